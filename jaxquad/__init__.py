@@ -1,0 +1,94 @@
+"""jaxquad: batched, differentiable multirotor dynamics in JAX.
+
+The vehicle model comes first in every call::
+
+    import jaxquad
+    params = jaxquad.preset("seed004")
+    state0 = jaxquad.hover_state(params)
+    states = jaxquad.rollout(params, state0, commands, dt=1e-3)
+"""
+
+from jaxquad.dynamics import dynamics, hover_state, inverse_inertia
+from jaxquad.errors import UserError
+from jaxquad.integrate import TABLEAUS, Tableau, batch_rollout, is_finite, rollout, step
+from jaxquad.params import (
+    Params,
+    Terms,
+    load_params,
+    make_params,
+    params_from_dict,
+    params_to_dict,
+    preset,
+    preset_names,
+    preset_source,
+    write_params_toml,
+)
+from jaxquad.policy import FunctionPolicy, Policy, as_policy
+from jaxquad.rotors import allocation_matrix, body_wrench, hover_speed
+from jaxquad.scenarios import PiecewisePolicy, scenario, seed004_scenario
+from jaxquad.state import (
+    EulerState,
+    State,
+    euler_rate_matrix,
+    euler_to_matrix,
+    euler_to_quat,
+    matrix_to_euler,
+    matrix_to_quat,
+    normalize_quat,
+    quat_derivative,
+    quat_multiply,
+    quat_rotate,
+    quat_to_euler,
+    quat_to_matrix,
+    to_euler_state,
+    to_quat_state,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "EulerState",
+    "FunctionPolicy",
+    "Params",
+    "PiecewisePolicy",
+    "Policy",
+    "State",
+    "TABLEAUS",
+    "Tableau",
+    "Terms",
+    "UserError",
+    "allocation_matrix",
+    "as_policy",
+    "batch_rollout",
+    "body_wrench",
+    "dynamics",
+    "euler_rate_matrix",
+    "euler_to_matrix",
+    "euler_to_quat",
+    "hover_speed",
+    "hover_state",
+    "inverse_inertia",
+    "is_finite",
+    "load_params",
+    "make_params",
+    "matrix_to_euler",
+    "matrix_to_quat",
+    "normalize_quat",
+    "params_from_dict",
+    "params_to_dict",
+    "preset",
+    "preset_names",
+    "preset_source",
+    "quat_derivative",
+    "quat_multiply",
+    "quat_rotate",
+    "quat_to_euler",
+    "quat_to_matrix",
+    "rollout",
+    "scenario",
+    "seed004_scenario",
+    "step",
+    "to_euler_state",
+    "to_quat_state",
+    "write_params_toml",
+]

@@ -1,0 +1,241 @@
+"""The `jaxquad` command line.
+
+Every user mistake (a bad option, file or parameter) ends in one line on stderr naming the
+culprit and exit status 2; nothing is guessed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import NoReturn
+
+from jaxquad.errors import UserError
+
+__all__ = ["main"]
+
+EXIT_USAGE = 2
+EXIT_DIVERGED = 3
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line, without the usage block."""
+
+    def error(self, message: str) -> NoReturn:
+        raise UserError(f"{self.prog}: error: {message}")
+
+
+def _positive_float(option: str):
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{option}: expected a number, got {text!r}") from None
+        if not math.isfinite(value) or value <= 0:
+            raise argparse.ArgumentTypeError(f"{option}: must be a positive number, got {text}")
+        return value
+
+    return parse
+
+
+def _add_vehicle_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument(
+        "--preset", metavar="NAME", help="preset vehicle (see `jaxquad presets`; default seed004)"
+    )
+    group.add_argument(
+        "--params", metavar="FILE", type=Path, help="vehicle parameter file, TOML or JSON"
+    )
+
+
+def _load_vehicle(args: argparse.Namespace):
+    from jaxquad.params import load_params, preset
+
+    if args.params is not None:
+        return load_params(args.params)
+    return preset(args.preset or "seed004")
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="jaxquad", description="Batched, differentiable multirotor dynamics.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    sim = sub.add_parser(
+        "simulate",
+        help="simulate one vehicle open loop and write its trajectory",
+        description="Simulate one vehicle under a built-in scenario or a control file and "
+        "write the trajectory CSV (t, x, y, z, vx, vy, vz, qx, qy, qz, qw, p, q, r, w1..wR, "
+        "roll, pitch, yaw) or an NPZ with the same names.",
+    )
+    _add_vehicle_options(sim)
+    source = sim.add_mutually_exclusive_group(required=True)
+    source.add_argument("--scenario", metavar="NAME", help="built-in rotor speed profile: seed004")
+    source.add_argument(
+        "--controls",
+        metavar="FILE",
+        type=Path,
+        help="CSV with columns t, w1..wR (rad/s), zero-order hold",
+    )
+    sim.add_argument(
+        "--duration",
+        metavar="S",
+        required=True,
+        type=_positive_float("--duration"),
+        help="simulated time, s",
+    )
+    sim.add_argument(
+        "--dt", metavar="S", required=True, type=_positive_float("--dt"), help="integrator step, s"
+    )
+    sim.add_argument(
+        "--integrator",
+        choices=["rk4", "euler"],
+        default="rk4",
+        help="fixed-step integrator (default rk4)",
+    )
+    sim.add_argument("--x64", action="store_true", help="compute in float64 (default float32)")
+    sim.add_argument(
+        "--init",
+        metavar="FILE",
+        type=Path,
+        help="JSON with pos, vel, quat (x, y, z, w), omega, rotor_speed",
+    )
+    sim.add_argument(
+        "--out", metavar="FILE", type=Path, required=True, help="output trajectory, .csv or .npz"
+    )
+    sim.add_argument(
+        "--plot",
+        metavar="FILE.png",
+        type=Path,
+        help="also plot the states against time and the 3D path",
+    )
+    sim.set_defaults(func=_cmd_simulate)
+
+    pre = sub.add_parser(
+        "presets",
+        help="list the preset vehicles and their sources",
+        description="List the preset vehicles and their sources.",
+    )
+    pre.set_defaults(func=_cmd_presets)
+    return parser
+
+
+def _steps(duration: float, dt: float) -> int:
+    if dt > duration:
+        raise UserError(f"--dt {dt:g}: longer than --duration {duration:g}")
+    steps = round(duration / dt)
+    if abs(steps * dt - duration) > 1e-9 * duration:
+        raise UserError(f"--duration {duration:g}: not a whole number of steps of --dt {dt:g}")
+    return steps
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    if args.out.suffix.lower() not in (".csv", ".npz"):
+        raise UserError(f"--out {args.out}: output must end in .csv or .npz")
+    if args.plot is not None and args.plot.suffix.lower() != ".png":
+        raise UserError(f"--plot {args.plot}: plot file must end in .png")
+    steps = _steps(args.duration, args.dt)
+
+    import jax
+
+    if args.x64:
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxquad.dynamics import hover_state
+    from jaxquad.integrate import is_finite, rollout
+    from jaxquad.io import (
+        controls_to_steps,
+        read_controls,
+        read_init,
+        trajectory_columns,
+        trajectory_table,
+        write_trajectory,
+    )
+    from jaxquad.scenarios import scenario
+
+    params = _load_vehicle(args)
+    num_rotors = params.num_rotors
+    if args.controls is not None:
+        t_rows, w_rows = read_controls(args.controls, num_rotors)
+        commands = jnp.asarray(controls_to_steps(t_rows, w_rows, steps, args.dt))
+        first = commands[0]
+    else:
+        commands = scenario(args.scenario, params)
+        first = commands.at(0.0)
+    init = read_init(args.init, num_rotors) if args.init is not None else {}
+    dtype = params.mass.dtype
+    base = hover_state(params)
+    state0 = base.replace(
+        pos=jnp.asarray(init.get("pos", np.zeros(3)), dtype),
+        vel=jnp.asarray(init.get("vel", np.zeros(3)), dtype),
+        quat=jnp.asarray(init.get("quat", np.array([0.0, 0.0, 0.0, 1.0])), dtype),
+        omega=jnp.asarray(init.get("omega", np.zeros(3)), dtype),
+        rotor_speed=jnp.asarray(init["rotor_speed"], dtype)
+        if "rotor_speed" in init
+        else jnp.asarray(first, dtype),
+    )
+    states = rollout(params, state0, commands, args.dt, method=args.integrator, steps=steps)
+    t = np.arange(steps + 1) * args.dt
+    write_trajectory(args.out, t, states)
+    if args.plot is not None:
+        from jaxquad.plots import plot_trajectory
+
+        label = args.params.name if args.params is not None else (args.preset or "seed004")
+        plot_trajectory(
+            trajectory_table(t, states),
+            trajectory_columns(num_rotors),
+            args.plot,
+            title=f"jaxquad simulate: {label}, {args.integrator}, dt {args.dt:g} s",
+        )
+    finite = np.asarray(is_finite(states))
+    if not finite.all():
+        k = int(np.argmin(finite))
+        print(
+            f"jaxquad simulate: the state became non-finite at t = {t[k]:g} s "
+            f"(written to {args.out} as NaN)",
+            file=sys.stderr,
+        )
+        return EXIT_DIVERGED
+    return 0
+
+
+def _cmd_presets(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from jaxquad.params import PRESETS, preset
+
+    print(f"{'name':<12} {'rotors':>6} {'mass kg':>8}  source")
+    for name, (_, source) in PRESETS.items():
+        p = preset(name)
+        print(f"{name:<12} {p.num_rotors:>6} {float(np.asarray(p.mass)):>8.3f}  {source}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the `jaxquad` command; returns the exit status."""
+    parser = _build_parser()
+    args = None
+    try:
+        args = parser.parse_args(argv)
+        return args.func(args)
+    except UserError as exc:
+        message = " ".join(str(exc).split())
+        if not message.startswith("jaxquad"):
+            command = getattr(args, "command", None)
+            message = (
+                f"jaxquad {command}: error: {message}" if command else f"jaxquad: error: {message}"
+            )
+        print(message, file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("jaxquad: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,90 @@
+"""Newton-Euler equations of a multirotor: the time derivative of the state.
+
+Translational: m dv/dt = R(q) F_B - m g e_z (world frame).
+Rotational: J domega/dt = tau_B - omega x (J omega) (body frame).
+Attitude: dq/dt = q (x) (omega, 0) / 2, or, for `EulerState`, the ZYX Euler rates
+d(roll, pitch, yaw)/dt = W(roll, pitch) omega of the seed assignment's equations (1)-(2).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxquad.params import Params
+from jaxquad.rotors import body_wrench, effective_rotor_speed, hover_speed, motor_derivative
+from jaxquad.state import (
+    EulerState,
+    State,
+    euler_rate_matrix,
+    euler_to_matrix,
+    quat_derivative,
+    quat_to_matrix,
+)
+
+__all__ = ["dynamics", "hover_state", "inverse_inertia"]
+
+Array = jax.Array
+
+
+def inverse_inertia(params: Params) -> Array:
+    """(3, 3) inverse of the inertia tensor."""
+    return jnp.linalg.inv(params.inertia)
+
+
+def _rigid_body(
+    params: Params, inv_inertia: Array, rot: Array, state: State | EulerState, command: Array
+) -> tuple[Array, Array, Array]:
+    """Acceleration (world), angular acceleration (body) and rotor acceleration."""
+    v_body = rot.T @ state.vel
+    w = effective_rotor_speed(params, state.rotor_speed, command)
+    force, torque = body_wrench(params, w, v_body, state.omega)
+    gravity = jnp.stack(
+        [jnp.zeros_like(params.gravity), jnp.zeros_like(params.gravity), params.gravity]
+    )
+    acc = rot @ force / params.mass - gravity
+    omega = state.omega
+    gyro = jnp.cross(omega, params.inertia @ omega)
+    omega_dot = inv_inertia @ (torque - gyro)
+    return acc, omega_dot, motor_derivative(params, state.rotor_speed, command)
+
+
+def dynamics_with(
+    params: Params, inv_inertia: Array, state: State | EulerState, command: Array
+) -> State | EulerState:
+    """`dynamics` with the inverse inertia supplied (computed once outside a rollout)."""
+    if isinstance(state, EulerState):
+        rot = euler_to_matrix(state.euler)
+        acc, omega_dot, rotor_dot = _rigid_body(params, inv_inertia, rot, state, command)
+        euler_dot = euler_rate_matrix(state.euler) @ state.omega
+        return EulerState(state.vel, acc, euler_dot, omega_dot, rotor_dot)
+    rot = quat_to_matrix(state.quat)
+    acc, omega_dot, rotor_dot = _rigid_body(params, inv_inertia, rot, state, command)
+    quat_dot = quat_derivative(state.quat, state.omega)
+    return State(state.vel, acc, quat_dot, omega_dot, rotor_dot)
+
+
+def dynamics(params: Params, state: State | EulerState, command: Array) -> State | EulerState:
+    """Time derivative of the state of one vehicle.
+
+    Args:
+      params: the vehicle (unbatched leaves).
+      state: a `State` (quaternion) or an `EulerState` (ZYX angles).
+      command: (R,) rotor speed commands, rad/s, saturated to the rotor speed limits.
+
+    Returns:
+      The derivative as a pytree of the same type. Its `rotor_speed` field is the motor-lag
+      rate; with instant rotors it is zero (the integrator then sets the rotor speeds to the
+      saturated command).
+    """
+    return dynamics_with(params, inverse_inertia(params), state, command)
+
+
+def hover_state(params: Params) -> State:
+    """At the origin, level, at rest, every rotor at `hover_speed`."""
+    dtype = params.mass.dtype
+    w = hover_speed(params)
+    zeros3 = jnp.zeros(params.mass.shape + (3,), dtype)
+    quat = jnp.zeros(params.mass.shape + (4,), dtype).at[..., 3].set(1.0)
+    rotor = jnp.broadcast_to(w[..., None], params.mass.shape + (params.num_rotors,))
+    return State(zeros3, zeros3, quat, zeros3, rotor.astype(dtype))
