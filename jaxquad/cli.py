@@ -51,12 +51,15 @@ def _add_vehicle_options(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _load_vehicle(args: argparse.Namespace):
-    from jaxquad.params import load_params, preset
+def _load_vehicle(args: argparse.Namespace, dtype=None):
+    from jaxquad.params import PRESETS, load_params, preset
 
     if args.params is not None:
-        return load_params(args.params)
-    return preset(args.preset or "seed004")
+        return load_params(args.params, dtype=dtype)
+    name = args.preset or "seed004"
+    if name not in PRESETS:
+        raise UserError(f"--preset {name}: unknown preset (available: {', '.join(PRESETS)})")
+    return preset(name, dtype=dtype)
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -158,7 +161,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     )
     from jaxquad.scenarios import scenario
 
-    params = _load_vehicle(args)
+    # float32 unless --x64, also where the calling process has enabled x64 itself.
+    params = _load_vehicle(args, dtype=jnp.float64 if args.x64 else jnp.float32)
     num_rotors = params.num_rotors
     if args.controls is not None:
         t_rows, w_rows = read_controls(args.controls, num_rotors)
@@ -186,12 +190,15 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         from jaxquad.plots import plot_trajectory
 
         label = args.params.name if args.params is not None else (args.preset or "seed004")
-        plot_trajectory(
-            trajectory_table(t, states),
-            trajectory_columns(num_rotors),
-            args.plot,
-            title=f"jaxquad simulate: {label}, {args.integrator}, dt {args.dt:g} s",
-        )
+        try:
+            plot_trajectory(
+                trajectory_table(t, states),
+                trajectory_columns(num_rotors),
+                args.plot,
+                title=f"jaxquad simulate: {label}, {args.integrator}, dt {args.dt:g} s",
+            )
+        except OSError as exc:
+            raise UserError(f"--plot {args.plot}: cannot write ({exc.strerror or exc})") from None
     finite = np.asarray(is_finite(states))
     if not finite.all():
         k = int(np.argmin(finite))

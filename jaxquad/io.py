@@ -7,6 +7,7 @@ CSV files, the line number (the header is line 1).
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import os
@@ -91,54 +92,72 @@ def write_trajectory(path: str | Path, t: np.ndarray, states: State) -> None:
 
     else:
         raise UserError(f"--out {path}: output must end in .csv or .npz")
-    _atomic_write(path, write)
+    try:
+        _atomic_write(path, write)
+    except OSError as exc:
+        raise UserError(f"--out {path}: cannot write ({exc.strerror or exc})") from None
 
 
 def read_csv_table(path: str | Path, option: str) -> tuple[list[str], np.ndarray]:
     """Read a numeric CSV with a header row; refuse empty, ragged or non-finite rows."""
+    header, data, _ = read_csv_table_lines(path, option)
+    return header, data
+
+
+def read_csv_table_lines(
+    path: str | Path, option: str
+) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """`read_csv_table`, plus the line number in the file of each data row (header: line 1)."""
     name = f"{option} {path}" if option else str(path)
     try:
-        fh = open(path, newline="", encoding="utf-8")  # noqa: SIM115
+        raw = Path(path).read_bytes()
     except FileNotFoundError:
         raise UserError(f"{name}: no such file") from None
     except OSError as exc:
         raise UserError(f"{name}: cannot read ({exc.strerror})") from None
-    with fh:
-        reader = csv.reader(fh)
-        try:
-            header = next(reader)
-        except StopIteration:
-            raise UserError(f"{name}: line 1: empty file, expected a header row") from None
-        except (csv.Error, UnicodeDecodeError) as exc:
-            raise UserError(f"{name}: line 1: not a CSV file ({exc})") from None
-        header = [h.strip() for h in header]
-        if len(set(header)) != len(header):
-            raise UserError(f"{name}: line 1: duplicate column names")
-        rows: list[list[float]] = []
-        line = 1
-        try:
-            for line, row in enumerate(reader, start=2):
-                if not row or all(not c.strip() for c in row):
-                    continue
-                if len(row) != len(header):
-                    raise UserError(
-                        f"{name}: line {line}: {len(row)} values but the header has "
-                        f"{len(header)} columns"
-                    )
-                try:
-                    values = [float(c) for c in row]
-                except ValueError:
-                    bad = next(c for c in row if not _is_float(c))
-                    raise UserError(f"{name}: line {line}: not a number: {bad.strip()!r}") from None
-                if not all(math.isfinite(v) for v in values):
-                    col = header[next(i for i, v in enumerate(values) if not math.isfinite(v))]
-                    raise UserError(f"{name}: line {line}: non-finite value in column '{col}'")
-                rows.append(values)
-        except (csv.Error, UnicodeDecodeError) as exc:
-            raise UserError(f"{name}: line {line}: unreadable CSV ({exc})") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise UserError(f"{name}: line {line}: not UTF-8 text") from None
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        header = next(reader)
+    except StopIteration:
+        raise UserError(f"{name}: line 1: empty file, expected a header row") from None
+    except csv.Error as exc:
+        raise UserError(f"{name}: line 1: not a CSV file ({exc})") from None
+    header = [h.strip() for h in header]
+    if len(set(header)) != len(header):
+        raise UserError(f"{name}: line 1: duplicate column names")
+    rows: list[list[float]] = []
+    lines: list[int] = []
+    line = reader.line_num
+    try:
+        for row in reader:
+            line = reader.line_num
+            if not row or all(not c.strip() for c in row):
+                continue
+            if len(row) != len(header):
+                raise UserError(
+                    f"{name}: line {line}: {len(row)} values but the header has "
+                    f"{len(header)} columns"
+                )
+            try:
+                values = [float(c) for c in row]
+            except ValueError:
+                bad = next(c for c in row if not _is_float(c))
+                raise UserError(f"{name}: line {line}: not a number: {bad.strip()!r}") from None
+            if not all(math.isfinite(v) for v in values):
+                col = header[next(i for i, v in enumerate(values) if not math.isfinite(v))]
+                raise UserError(f"{name}: line {line}: non-finite value in column '{col}'")
+            rows.append(values)
+            lines.append(line)
+    except csv.Error as exc:
+        raise UserError(f"{name}: line {reader.line_num}: unreadable CSV ({exc})") from None
     if not rows:
-        raise UserError(f"{name}: no data rows after the header")
-    return header, np.asarray(rows, dtype=np.float64)
+        raise UserError(f"{name}: line 2: no data rows after the header")
+    return header, np.asarray(rows, dtype=np.float64), np.asarray(lines)
 
 
 def _is_float(text: str) -> bool:
@@ -149,17 +168,17 @@ def _is_float(text: str) -> bool:
     return True
 
 
-def _check_time(name: str, t: np.ndarray, first_line: int = 2) -> None:
+def _check_time(name: str, t: np.ndarray, lines: np.ndarray) -> None:
     bad = np.nonzero(np.diff(t) <= 0)[0]
     if bad.size:
-        line = first_line + int(bad[0]) + 1
+        line = int(lines[bad[0] + 1])
         raise UserError(f"{name}: line {line}: time does not increase (t = {t[bad[0] + 1]:g})")
 
 
 def read_controls(path: str | Path, num_rotors: int) -> tuple[np.ndarray, np.ndarray]:
     """Read a controls CSV with columns ``t, w1..wR`` (rad/s). Returns (t (K,), w (K, R))."""
     name = f"--controls {path}"
-    header, data = read_csv_table(path, "--controls")
+    header, data, lines = read_csv_table_lines(path, "--controls")
     expected = ["t"] + [f"w{i + 1}" for i in range(num_rotors)]
     missing = [c for c in expected if c not in header]
     if missing:
@@ -174,12 +193,12 @@ def read_controls(path: str | Path, num_rotors: int) -> tuple[np.ndarray, np.nda
         )
     t = data[:, header.index("t")]
     w = data[:, [header.index(c) for c in expected[1:]]]
-    _check_time(name, t)
+    _check_time(name, t, lines)
     if t[0] > 0:
-        raise UserError(f"{name}: line 2: the first row must be at t <= 0 (got t = {t[0]:g})")
+        raise UserError(f"{name}: line {int(lines[0])}: the first row must be at t <= 0 (got t = {t[0]:g})")
     neg = np.nonzero(np.any(w < 0, axis=1))[0]
     if neg.size:
-        raise UserError(f"{name}: line {int(neg[0]) + 2}: rotor speeds must be non-negative")
+        raise UserError(f"{name}: line {int(lines[neg[0]])}: rotor speeds must be non-negative")
     return t, w
 
 
@@ -203,7 +222,7 @@ def read_init(path: str | Path, num_rotors: int) -> dict[str, np.ndarray]:
     except (OSError, UnicodeDecodeError) as exc:
         raise UserError(f"{name}: cannot read ({exc})") from None
     try:
-        values = json.loads(text)
+        values = json.loads(text, object_pairs_hook=_no_duplicates(name))
     except json.JSONDecodeError as exc:
         raise UserError(f"{name}: line {exc.lineno}: invalid JSON: {exc.msg}") from None
     if not isinstance(values, dict):
@@ -230,6 +249,20 @@ def read_init(path: str | Path, num_rotors: int) -> dict[str, np.ndarray]:
     return out
 
 
+def _no_duplicates(name: str) -> Any:
+    """A `json.loads` object hook that refuses a key given twice in one object."""
+
+    def hook(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for key, value in pairs:
+            if key in out:
+                raise UserError(f"{name}: key '{key}': given twice")
+            out[key] = value
+        return out
+
+    return hook
+
+
 def _vector(value: Any, length: int, where: str) -> np.ndarray:
     if (
         not isinstance(value, Sequence)
@@ -237,7 +270,10 @@ def _vector(value: Any, length: int, where: str) -> np.ndarray:
         or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value)
     ):
         raise UserError(f"{where}: expected a list of {length} numbers")
-    arr = np.asarray(value, dtype=np.float64)
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except OverflowError:
+        raise UserError(f"{where}: number too large") from None
     if arr.shape != (length,):
         raise UserError(f"{where}: expected {length} numbers, got {arr.size}")
     if not np.all(np.isfinite(arr)):

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import numbers
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
@@ -132,16 +133,27 @@ class Params:
     def replace(self, **changes: Any) -> Params:
         """A copy with some fields changed.
 
-        Unless `terms` is given, the switch of each changed optional term follows the new
+        New leaves take the dtype of the leaves they replace. Unless `terms` is given, the switch of each changed optional term follows the new
         value when that value is concrete (non-zero switches it on, zero off); a traced value
         keeps the current switch.
         """
+        for name, value in list(changes.items()):
+            if name in _LEAF_NDIM:
+                changes[name] = jnp.asarray(value, dtype=getattr(self, name).dtype)
         if "terms" not in changes:
-            terms = self.terms
-            for name, value in changes.items():
-                if name in _TERM_OF_FIELD and not isinstance(value, jax.core.Tracer):
-                    terms = terms.replace(**_term_flags({name: value}, terms))
-            changes["terms"] = terms
+            concrete = {
+                name: value
+                for name, value in changes.items()
+                if name in _TERM_OF_FIELD and not isinstance(value, jax.core.Tracer)
+            }
+            # Saturation depends on both bounds: take the unchanged one from self.
+            bounds = ("rotor_speed_min", "rotor_speed_max")
+            if any(b in concrete for b in bounds):
+                for b in bounds:
+                    current = getattr(self, b)
+                    if b not in changes and not isinstance(current, jax.core.Tracer):
+                        concrete[b] = current
+            changes["terms"] = self.terms.replace(**_term_flags(concrete, self.terms))
         return dataclasses.replace(self, **changes)
 
 
@@ -193,12 +205,25 @@ def _where(source: str | None, key: str) -> str:
     return f"{source}: key '{key}'" if source else f"parameter '{key}'"
 
 
+def _is_numeric(value: Any) -> bool:
+    """True for numbers and (nested) lists or arrays of numbers; False for bools and strings."""
+    if isinstance(value, (bool, np.bool_)):
+        return False
+    if isinstance(value, numbers.Real):
+        return True
+    if isinstance(value, (np.ndarray, jax.Array)):
+        return value.dtype.kind in "fiu"
+    if isinstance(value, (list, tuple)):
+        return all(_is_numeric(v) for v in value)
+    return False
+
+
 def _as_float_array(value: Any, key: str, source: str | None) -> np.ndarray:
-    if isinstance(value, bool):
-        raise UserError(f"{_where(source, key)}: expected a number, got {value!r}")
+    if not _is_numeric(value):
+        raise UserError(f"{_where(source, key)}: expected numbers, got {value!r}")
     try:
         arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise UserError(f"{_where(source, key)}: expected numbers, got {value!r}") from None
     if not np.all(np.isfinite(arr[~np.isposinf(arr)] if key == "rotor_speed_max" else arr)):
         raise UserError(f"{_where(source, key)}: values must be finite")
@@ -258,7 +283,7 @@ def validate_dict(values: Mapping[str, Any], source: str | None = None) -> dict[
         raise UserError(f"{_where(source, 'inertia')}: matrix is not symmetric")
     if np.linalg.eigvalsh(inertia).min() <= 0:
         raise UserError(f"{_where(source, 'inertia')}: matrix is not positive definite")
-    out["inertia"] = 0.5 * (inertia + inertia.T)
+    out["inertia"] = 0.5 * inertia + 0.5 * inertia.T
 
     pos = out["rotor_positions"]
     if pos.ndim != 2 or pos.shape[1] != 3 or pos.shape[0] < 1:
@@ -346,12 +371,26 @@ def load_params(path: str | Path, *, dtype: Any = None) -> Params:
             raise UserError(f"{name}: invalid TOML: {exc}") from None
     elif suffix == ".json":
         try:
-            values = json.loads(text)
+            values = json.loads(text, object_pairs_hook=_no_duplicate_keys(name))
         except json.JSONDecodeError as exc:
             raise UserError(f"{name}: line {exc.lineno}: invalid JSON: {exc.msg}") from None
     else:
         raise UserError(f"{name}: parameter file must end in .toml or .json")
     return params_from_dict(values, source=name, dtype=dtype)
+
+
+def _no_duplicate_keys(name: str) -> Any:
+    """A `json.loads` object hook that refuses a key given twice (as TOML does)."""
+
+    def hook(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for key, value in pairs:
+            if key in out:
+                raise UserError(f"{name}: key '{key}': given twice")
+            out[key] = value
+        return out
+
+    return hook
 
 
 def write_params_toml(params: Params, path: str | Path) -> None:

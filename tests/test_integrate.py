@@ -1,0 +1,358 @@
+"""Integrators and rollouts: accuracy order, the seed scenario, batching, gradients, compilation."""
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+import jaxquad as jq
+from jaxquad.integrate import _rollout
+
+# --------------------------------------------------------------------------- seed scenario
+
+
+def _seed_reference(t_end=4.0):
+    """The seed equations, written independently: ZYX Euler angles, body rates, "+" torques.
+
+    The rotor profile is evaluated in continuous time; each piece of the profile is integrated
+    on its own interval with DOP853 at tight tolerances.
+    """
+    m, l, k, b, g = 0.450, 0.225, 2.98e-6, 1.14e-7, 9.81
+    inertia = np.diag([4.85e-3, 4.85e-3, 8.80e-3])
+    wh = math.sqrt(m * g / (4 * k))
+    pieces = [
+        (0.0, 1.0, lambda t: wh + 70 * math.sin(2 * math.pi * t / 4)),
+        (1.0, 2.0, lambda t: wh - 77 * math.sin(2 * math.pi * t / 4)),
+        (2.0, t_end, lambda t: wh),
+    ]
+
+    def rhs(t, y, profile):
+        _, _, _, vx, vy, vz, phi, theta, psi, p, q, r = y
+        w2 = np.full(4, profile(t)) ** 2
+        thrust = k * w2.sum()
+        tau = np.array(
+            [k * l * (w2[3] - w2[1]), k * l * (w2[2] - w2[0]), b * (w2[0] - w2[1] + w2[2] - w2[3])]
+        )
+        cph, sph, cth, sth, cps, sps = (
+            math.cos(phi),
+            math.sin(phi),
+            math.cos(theta),
+            math.sin(theta),
+            math.cos(psi),
+            math.sin(psi),
+        )
+        acc = np.array(
+            [
+                (cph * sth * cps + sph * sps) * thrust / m,
+                (cph * sth * sps - sph * cps) * thrust / m,
+                cph * cth * thrust / m - g,
+            ]
+        )
+        omega = np.array([p, q, r])
+        euler_dot = np.array(
+            [
+                p + sph * math.tan(theta) * q + cph * math.tan(theta) * r,
+                cph * q - sph * r,
+                (sph * q + cph * r) / cth,
+            ]
+        )
+        omega_dot = np.linalg.solve(inertia, tau - np.cross(omega, inertia @ omega))
+        return np.concatenate([[vx, vy, vz], acc, euler_dot, omega_dot])
+
+    y = np.zeros(12)
+    samples = {}
+    for t0, t1, profile in pieces:
+        sol = solve_ivp(
+            rhs,
+            (t0, t1),
+            y,
+            method="DOP853",
+            rtol=1e-12,
+            atol=1e-13,
+            args=(profile,),
+            dense_output=True,
+        )
+        y = sol.y[:, -1]
+        for t in (0.5, 1.0, 1.5, 2.0, 3.0, 4.0):
+            if t0 < t <= t1:
+                samples[t] = sol.sol(t)
+    return samples
+
+
+@pytest.fixture(scope="module")
+def seed_reference():
+    return _seed_reference()
+
+
+@pytest.mark.parametrize("dtype, tol", [(jnp.float64, 1e-9), (jnp.float32, 2e-4)])
+def test_seed_scenario_matches_independent_solution(seed_reference, dtype, tol):
+    p = jq.preset("seed004", dtype=dtype)
+    policy = jq.seed004_scenario(p)
+    s0 = jq.hover_state(p).replace(rotor_speed=policy.at(0.0))
+    states = jq.rollout(p, s0, policy, 1e-3, steps=4000)
+    assert states.pos.dtype == dtype
+    for t, ref in seed_reference.items():
+        k = round(t * 1000)
+        np.testing.assert_allclose(states.pos[k], ref[:3], atol=tol, err_msg=f"t={t}")
+        np.testing.assert_allclose(states.vel[k], ref[3:6], atol=50 * tol, err_msg=f"t={t}")
+    assert abs(float(states.pos[2000, 2]) - 1.09) < 0.01  # climbs about 1.09 m ...
+    assert abs(float(states.pos[4000, 2] - states.pos[2000, 2])) < 1e-3  # ... and holds
+    np.testing.assert_array_equal(states.pos[:, :2], 0.0)  # no lateral drift at all
+
+
+def test_seed_scenario_steps_never_straddle_a_jump():
+    """With a step that does not divide the jump times the error is O(dt), not O(dt^4),
+    but no step samples the far side of a jump: the left limit is used up to t = 1 s."""
+    p = jq.preset("seed004")
+    policy = jq.seed004_scenario(p)
+    wh = float(jq.hover_speed(p))
+    np.testing.assert_allclose(policy.at(0.999999), wh + 70 * math.sin(2 * math.pi * 0.999999 / 4))
+    np.testing.assert_allclose(policy.at(1.0), wh - 77.0)
+    np.testing.assert_allclose(policy.at(3.0), wh)
+    # Inside a rollout, the step [0.999, 1.0] ends on the climbing piece: the rotor speed of
+    # the state at t = 1 s (instant rotors: the last command that acted) is w_hover + 70.
+    s0 = jq.hover_state(p).replace(rotor_speed=policy.at(0.0))
+    states = jq.rollout(p, s0, policy, 1e-3, steps=1001)
+    np.testing.assert_allclose(states.rotor_speed[1000], wh + 70.0, rtol=1e-12)
+    np.testing.assert_allclose(
+        states.rotor_speed[1001], wh - 77 * math.sin(2 * math.pi * 1.001 / 4), rtol=1e-12
+    )
+
+
+# --------------------------------------------------------------------------- order of accuracy
+
+
+def _smooth_flight(method, dt, t_end=0.8):
+    p = jq.preset("hexacopter").replace(rotor_inertia=2e-5)
+    wh = float(jq.hover_speed(p))
+    phase = jnp.arange(6.0)
+
+    def command(t, state):
+        return wh + 20.0 * jnp.sin(4.0 * t + phase)
+
+    s0 = jq.hover_state(p).replace(
+        vel=jnp.array([0.5, 0.2, 0.0]), omega=jnp.array([0.3, -0.2, 0.4])
+    )
+    steps = round(t_end / dt)
+    final = jq.rollout(p, s0, command, dt, method=method, steps=steps, save="final")
+    return np.concatenate([np.asarray(x) for x in jax.tree.leaves(final)])
+
+
+@pytest.mark.parametrize("method, order", [("rk4", 4), ("euler", 1)])
+def test_convergence_order(method, order):
+    reference = _smooth_flight("rk4", 2.5e-4)
+    dts = (
+        np.array([0.04, 0.02, 0.01, 0.005])
+        if method == "rk4"
+        else np.array([0.01, 0.005, 0.0025, 0.00125])
+    )
+    errors = np.array([np.abs(_smooth_flight(method, dt) - reference).max() for dt in dts])
+    slope = np.polyfit(np.log(dts), np.log(errors), 1)[0]
+    assert order - 0.3 < slope < order + 0.4, (slope, errors)
+
+
+# --------------------------------------------------------------------------- rollout API
+
+
+def test_save_options_agree():
+    p = jq.preset("crazyflie")
+    s0 = jq.hover_state(p)
+    commands = jnp.asarray(np.random.default_rng(0).normal(1790.0, 30.0, (200, 4)))
+    full = jq.rollout(p, s0, commands, 1e-3)
+    final = jq.rollout(p, s0, commands, 1e-3, save="final")
+    every = jq.rollout(p, s0, commands, 1e-3, save=20)
+    assert full.pos.shape == (201, 3) and every.pos.shape == (11, 3)
+    np.testing.assert_array_equal(final.pos, full.pos[-1])
+    np.testing.assert_array_equal(every.quat, full.quat[::20])
+    with pytest.raises(ValueError, match="multiple"):
+        jq.rollout(p, s0, commands, 1e-3, save=30)
+
+
+@dataclasses.dataclass(frozen=True)
+class SampleAndHold(jq.Policy):
+    """A controller running at a slower rate: it samples every `every` steps and holds."""
+
+    base: jax.Array
+    gain: jax.Array
+    every: int = dataclasses.field(metadata={"static": True})
+
+    def init(self, state0, t0):
+        return (jnp.zeros((), jnp.int32), self.base)
+
+    def update(self, memory, t, state, dt):
+        count, held = memory
+        fresh = self.base - self.gain * state.vel[2]
+        held = jnp.where(count % self.every == 0, fresh, held)
+        return count + 1, held
+
+    def __call__(self, memory, t, state):
+        return memory[1]
+
+
+jax.tree_util.register_dataclass(SampleAndHold, data_fields=["base", "gain"], meta_fields=["every"])
+
+
+def test_policy_memory_is_carried_through_the_scan():
+    p = jq.preset("seed004")
+    wh = float(jq.hover_speed(p))
+    s0 = jq.hover_state(p).replace(vel=jnp.array([0.0, 0.0, 0.5]))
+    policy = SampleAndHold(jnp.full(4, wh), jnp.asarray(20.0), 10)
+    states = jq.rollout(p, s0, policy, 1e-3, steps=500)
+    # Replaying the held commands as a zero-order-hold array reproduces the flight.
+    commands = []
+    for k in range(500):
+        if k % 10 == 0:
+            held = wh - 20.0 * float(states.vel[k, 2])
+        commands.append([held] * 4)
+    replay = jq.rollout(p, s0, jnp.asarray(commands), 1e-3)
+    np.testing.assert_allclose(replay.pos, states.pos, atol=1e-12)
+    assert float(jnp.abs(states.vel[-1, 2])) < 0.4  # the feedback damps the climb (0.5 m/s)
+
+
+def test_batch_rollout_equals_vmap_of_rollout():
+    p = jq.preset("crazyflie")
+    n = 5
+    rng = np.random.default_rng(2)
+    batched = p.replace(
+        mass=jnp.asarray(rng.uniform(0.025, 0.035, n)),
+        k_thrust=jnp.asarray(rng.uniform(2.0e-8, 2.6e-8, n)),
+        inertia=jnp.asarray(np.stack([np.diag(rng.uniform(1.2e-5, 3e-5, 3)) for _ in range(n)])),
+    )
+    s0 = jq.hover_state(batched)  # batched parameters give a batch of states
+    assert s0.rotor_speed.shape == (n, 4)
+    commands = jnp.asarray(rng.normal(1790.0, 40.0, (n, 150, 4)))
+    got = jq.batch_rollout(batched, s0, commands, 1e-3)
+    axes = jq.integrate.params_axes(batched)
+    ref = jax.vmap(lambda pp, s, c: jq.rollout(pp, s, c, 1e-3), in_axes=(axes, 0, 0))(
+        batched, s0, commands
+    )
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12), got, ref)
+    assert got.pos.shape == (n, 151, 3)
+    # Each vehicle equals its own single rollout.
+    one_params = p.replace(
+        mass=batched.mass[3], k_thrust=batched.k_thrust[3], inertia=batched.inertia[3]
+    )
+    one = jq.rollout(one_params, jax.tree.map(lambda x: x[3], s0), commands[3], 1e-3)
+    np.testing.assert_allclose(got.pos[3], one.pos, rtol=1e-12, atol=1e-13)
+    # Shared parameters broadcast; a policy is shared too.
+    shared = jq.batch_rollout(p, s0, commands, 1e-3, save="final")
+    assert shared.pos.shape == (n, 3)
+    pol = jq.batch_rollout(p, s0, lambda t, s: jnp.full(4, 1790.0), 1e-3, steps=50, save="final")
+    assert pol.pos.shape == (n, 3)
+
+
+def test_a_diverging_vehicle_is_flagged_and_does_not_disturb_the_others():
+    p = jq.preset("seed004")
+    s0 = jax.vmap(lambda _: jq.hover_state(p))(jnp.arange(3))
+    s0 = s0.replace(omega=s0.omega.at[1].set(jnp.array([1e300, 0.0, 0.0])))
+    commands = jnp.tile(jq.hover_state(p).rotor_speed, (3, 100, 1))
+    out = jq.batch_rollout(p, s0, commands, 1e-3)
+    flags = np.asarray(jq.is_finite(out))
+    assert flags.shape == (3, 101)
+    assert flags[0].all() and flags[2].all() and not flags[1, -1]
+    alone = jq.rollout(p, jq.hover_state(p), commands[0], 1e-3)
+    np.testing.assert_array_equal(out.pos[0], alone.pos)
+    np.testing.assert_array_equal(out.pos[2], alone.pos)
+
+
+def test_no_recompilation_for_new_values():
+    p = jq.preset("seed004")
+    s0 = jq.hover_state(p)
+    commands = jnp.full((100, 4), 610.0)
+    jq.rollout(p, s0, commands, 1e-3)
+    before = _rollout._cache_size()
+    for mass in (0.4, 0.5, 0.6):
+        jq.rollout(
+            p.replace(mass=jnp.asarray(mass)), s0.replace(pos=jnp.ones(3)), commands + mass, 2e-3
+        )
+    assert _rollout._cache_size() == before
+
+
+# --------------------------------------------------------------------------- gradients
+
+
+def _climb(params, w=620.0, steps=400):
+    s0 = jq.hover_state(params).replace(rotor_speed=jnp.full(4, w))
+    final = jq.rollout(params, s0, jnp.full((steps, 4), w), 1e-3, save="final")
+    return final.pos[2]
+
+
+def test_gradient_of_altitude_with_respect_to_k_thrust_matches_finite_difference():
+    p = jq.preset("seed004")
+    grad = jax.grad(lambda k: _climb(p.replace(k_thrust=k)))(p.k_thrust)
+    h = 1e-12
+    fd = (
+        _climb(p.replace(k_thrust=p.k_thrust + h)) - _climb(p.replace(k_thrust=p.k_thrust - h))
+    ) / (2 * h)
+    np.testing.assert_allclose(grad, fd, rtol=1e-6)
+    # Closed form for a constant-thrust climb: z = (4 k w^2 / m - g) t^2 / 2.
+    np.testing.assert_allclose(grad, 0.5 * 4 * 620.0**2 / 0.45 * 0.4**2, rtol=1e-9)
+
+
+def test_gradients_through_a_full_model_match_finite_differences():
+    p = jq.preset("crazyflie").replace(drag=jnp.array([0.01, 0.01, 0.02]), rotor_inertia=1e-8)
+    rng = np.random.default_rng(3)
+    commands = jnp.asarray(rng.normal(1790.0, 60.0, (300, 4)))
+    s0 = jq.hover_state(p).replace(vel=jnp.array([0.3, -0.2, 0.1]))
+
+    def loss(params, state0):
+        out = jq.rollout(params, state0, commands, 1e-3, save="final")
+        return jnp.sum(out.pos**2) + jnp.sum(out.quat[:3] ** 2) + jnp.sum(out.omega**2)
+
+    g_params, g_state = jax.grad(loss, argnums=(0, 1))(p, s0)
+    for name, h in [
+        ("k_thrust", 1e-12),
+        ("k_torque", 1e-14),
+        ("mass", 1e-7),
+        ("motor_tau", 1e-7),
+        ("rotor_drag", 1e-10),
+        ("drag", 1e-6),
+        ("rotor_inertia", 1e-10),
+    ]:
+        leaf = getattr(p, name)
+        direction = jnp.ones_like(leaf)
+        fd = (
+            loss(p.replace(**{name: leaf + h * direction}), s0)
+            - loss(p.replace(**{name: leaf - h * direction}), s0)
+        ) / (2 * h)
+        np.testing.assert_allclose(
+            jnp.sum(getattr(g_params, name) * direction), fd, rtol=2e-5, err_msg=name
+        )
+    # Inertia: a symmetric perturbation.
+    d = jnp.array([[1.0, 0.2, 0.0], [0.2, 1.0, 0.1], [0.0, 0.1, 1.0]]) * 1e-10
+    fd = (
+        loss(p.replace(inertia=p.inertia + d), s0) - loss(p.replace(inertia=p.inertia - d), s0)
+    ) / 2
+    np.testing.assert_allclose(jnp.sum(g_params.inertia * d), fd, rtol=2e-5)
+    # Initial state.
+    h = 1e-6
+    fd = (loss(p, s0.replace(omega=s0.omega + h)) - loss(p, s0.replace(omega=s0.omega - h))) / (
+        2 * h
+    )
+    np.testing.assert_allclose(jnp.sum(g_state.omega), fd, rtol=2e-5)
+
+
+def test_gradient_is_finite_from_rest_and_level():
+    """Grad-safe norms: no NaN at zero rates, zero velocity and the identity attitude."""
+    p = jq.preset("crazyflie")
+    s0 = jq.hover_state(p)
+    g = jax.grad(
+        lambda s: jnp.sum(
+            jq.rollout(p, s, jnp.tile(s0.rotor_speed, (50, 1)), 1e-3, save="final").pos
+        )
+    )(s0)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(g))
+
+
+def test_float32_rollout_stays_float32_and_close_to_float64():
+    p64 = jq.preset("luukkonen")
+    p32 = jq.preset("luukkonen", dtype=jnp.float32)
+    cmd = jnp.full((500, 4), 640.0)
+    out64 = jq.rollout(p64, jq.hover_state(p64), cmd, 1e-3, save="final")
+    out32 = jq.rollout(p32, jq.hover_state(p32), cmd.astype(jnp.float32), 1e-3, save="final")
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(out32))
+    np.testing.assert_allclose(out32.pos, out64.pos, atol=1e-5)
