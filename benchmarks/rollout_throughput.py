@@ -105,14 +105,16 @@ def main() -> None:
     for n in args.n:
         commands = rng.uniform(wh - 20, wh + 20, (n, args.steps, 4))
         state0 = jq.hover_state(params.replace(mass=jnp.full(n, float(params.mass))))
-        run = jax.jit(lambda s, c: jq.batch_rollout(params, s, c, args.dt, save="final"))
+        run = jax.jit(lambda s, c: jq.batch_rollout(params, s, c, args.dt, save="final"))  # noqa: B023
         c_jax = jnp.asarray(commands, params.mass.dtype)
         start = time.perf_counter()
         compiled = run.lower(state0, c_jax).compile()
         compile_s = time.perf_counter() - start
         out = compiled(state0, c_jax)
         jax.block_until_ready(out)
-        jax_s = median_time(lambda: jax.block_until_ready(compiled(state0, c_jax)), args.repeats)
+        jax_s = median_time(
+            lambda f=compiled, s=state0, c=c_jax: jax.block_until_ready(f(s, c)), args.repeats
+        )
 
         c_np = np.ascontiguousarray(commands.transpose(1, 2, 0))
         zeros = np.zeros((3, n))
@@ -120,7 +122,7 @@ def main() -> None:
         quat0[3] = 1.0
         np_out = numpy_rk4(pdict, zeros, zeros, quat0, zeros, c_np, args.dt)
         np_s = median_time(
-            lambda: numpy_rk4(pdict, zeros, zeros, quat0, zeros, c_np, args.dt),
+            lambda z=zeros, q=quat0, c=c_np: numpy_rk4(pdict, z, z, q, z, c, args.dt),
             max(1, args.repeats // 2),
         )
         diff = float(np.abs(np.asarray(out.pos) - np_out[0].T).max())
