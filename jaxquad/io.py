@@ -30,6 +30,7 @@ __all__ = [
     "controls_to_steps",
     "read_init",
     "read_csv_table",
+    "read_csv_table_lines",
 ]
 
 
@@ -104,9 +105,7 @@ def read_csv_table(path: str | Path, option: str) -> tuple[list[str], np.ndarray
     return header, data
 
 
-def read_csv_table_lines(
-    path: str | Path, option: str
-) -> tuple[list[str], np.ndarray, np.ndarray]:
+def read_csv_table_lines(path: str | Path, option: str) -> tuple[list[str], np.ndarray, np.ndarray]:
     """`read_csv_table`, plus the line number in the file of each data row (header: line 1)."""
     name = f"{option} {path}" if option else str(path)
     try:
@@ -195,7 +194,9 @@ def read_controls(path: str | Path, num_rotors: int) -> tuple[np.ndarray, np.nda
     w = data[:, [header.index(c) for c in expected[1:]]]
     _check_time(name, t, lines)
     if t[0] > 0:
-        raise UserError(f"{name}: line {int(lines[0])}: the first row must be at t <= 0 (got t = {t[0]:g})")
+        raise UserError(
+            f"{name}: line {int(lines[0])}: the first row must be at t <= 0 (got t = {t[0]:g})"
+        )
     neg = np.nonzero(np.any(w < 0, axis=1))[0]
     if neg.size:
         raise UserError(f"{name}: line {int(lines[neg[0]])}: rotor speeds must be non-negative")

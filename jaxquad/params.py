@@ -133,9 +133,9 @@ class Params:
     def replace(self, **changes: Any) -> Params:
         """A copy with some fields changed.
 
-        New leaves take the dtype of the leaves they replace. Unless `terms` is given, the switch of each changed optional term follows the new
-        value when that value is concrete (non-zero switches it on, zero off); a traced value
-        keeps the current switch.
+        New leaves take the dtype of the leaves they replace. Unless `terms` is given, the
+        switch of each changed optional term follows the new value when that value is concrete
+        (non-zero switches it on, zero off); a traced value keeps the current switch.
         """
         for name, value in list(changes.items()):
             if name in _LEAF_NDIM:
