@@ -16,10 +16,13 @@ from jaxquad.rotors import body_wrench, effective_rotor_speed, hover_speed, moto
 from jaxquad.state import (
     EulerState,
     State,
+    cross,
     euler_rate_matrix,
     euler_to_matrix,
+    matvec,
     quat_derivative,
     quat_to_matrix,
+    rmatvec,
 )
 
 __all__ = ["dynamics", "hover_state", "inverse_inertia"]
@@ -28,24 +31,27 @@ Array = jax.Array
 
 
 def inverse_inertia(params: Params) -> Array:
-    """(3, 3) inverse of the inertia tensor."""
-    return jnp.linalg.inv(params.inertia)
+    """(3, 3) inverse of the inertia tensor ((3, 3, ...) for trailing batch axes)."""
+    inertia = params.inertia
+    if inertia.ndim == 2:
+        return jnp.linalg.inv(inertia)
+    batch_first = jnp.moveaxis(inertia.reshape(3, 3, -1), -1, 0)
+    inv = jnp.moveaxis(jnp.linalg.inv(batch_first), 0, -1)
+    return inv.reshape(inertia.shape)
 
 
 def _rigid_body(
     params: Params, inv_inertia: Array, rot: Array, state: State | EulerState, command: Array
 ) -> tuple[Array, Array, Array]:
     """Acceleration (world), angular acceleration (body) and rotor acceleration."""
-    v_body = rot.T @ state.vel
+    v_body = rmatvec(rot, state.vel)
     w = effective_rotor_speed(params, state.rotor_speed, command)
     force, torque = body_wrench(params, w, v_body, state.omega)
-    gravity = jnp.stack(
-        [jnp.zeros_like(params.gravity), jnp.zeros_like(params.gravity), params.gravity]
-    )
-    acc = rot @ force / params.mass - gravity
+    acc = matvec(rot, force) / params.mass
+    acc = jnp.stack([acc[0], acc[1], acc[2] - params.gravity])
     omega = state.omega
-    gyro = jnp.cross(omega, params.inertia @ omega)
-    omega_dot = inv_inertia @ (torque - gyro)
+    gyro = cross(omega, matvec(params.inertia, omega))
+    omega_dot = matvec(inv_inertia, torque - gyro)
     return acc, omega_dot, motor_derivative(params, state.rotor_speed, command)
 
 
@@ -56,7 +62,7 @@ def dynamics_with(
     if isinstance(state, EulerState):
         rot = euler_to_matrix(state.euler)
         acc, omega_dot, rotor_dot = _rigid_body(params, inv_inertia, rot, state, command)
-        euler_dot = euler_rate_matrix(state.euler) @ state.omega
+        euler_dot = matvec(euler_rate_matrix(state.euler), state.omega)
         return EulerState(state.vel, acc, euler_dot, omega_dot, rotor_dot)
     rot = quat_to_matrix(state.quat)
     acc, omega_dot, rotor_dot = _rigid_body(params, inv_inertia, rot, state, command)

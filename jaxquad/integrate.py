@@ -139,8 +139,7 @@ def _save_every(save: str | int, steps: int) -> int:
     raise ValueError(f"save must be 'all', 'final' or a positive integer, got {save!r}")
 
 
-@functools.partial(jax.jit, static_argnames=("method", "save", "steps"))
-def _rollout(
+def _scan_rollout(
     params: Params,
     state0: State | EulerState,
     commands: Array | None,
@@ -197,6 +196,9 @@ def _rollout(
     return jax.tree.map(lambda x0, xs_: jnp.concatenate([x0[None], xs_]), state0, saved)
 
 
+_rollout = jax.jit(_scan_rollout, static_argnames=("method", "save", "steps"))
+
+
 def rollout(
     params: Params,
     state0: State | EulerState,
@@ -247,6 +249,9 @@ def params_axes(params: Params) -> Params:
     return Params(**axes, terms=params.terms)
 
 
+DEFAULT_CHUNK = 1024
+
+
 def batch_rollout(
     params: Params,
     state0: State | EulerState,
@@ -257,28 +262,126 @@ def batch_rollout(
     save: str | int = "all",
     steps: int | None = None,
     t0: float | Array = 0.0,
+    chunk: int | None = DEFAULT_CHUNK,
 ) -> State | EulerState:
     """`rollout` for N vehicles at once.
 
     Leaves of `state0` carry a leading batch axis N, and so do `commands` ((N, T, R)) when
     they are an array; a policy is shared by all vehicles. Leaves of `params` may carry the
     batch axis (one parameter set per vehicle) or not (shared). Results equal
-    ``jax.vmap(rollout)`` and carry the batch axis first (then time, for saved states).
+    ``jax.vmap(rollout)`` to rounding and carry the batch axis first (then time, for saved
+    states).
+
+    Underneath, the step runs on a component-first layout (each state component a contiguous
+    row of vehicles), and batches larger than `chunk` vehicles run block after block so that
+    each block stays in cache (None: one block). Results do not depend on `chunk`.
     """
     if isinstance(commands, Policy) or callable(commands):
         if steps is None:
             raise ValueError("batch_rollout with a policy needs steps=T")
-        policy = as_policy(commands)
+        policy, cmd = as_policy(commands), None
+    else:
+        cmd = commands
+        n = jnp.shape(commands)[1]
+        if steps is not None and steps != n:
+            raise ValueError(f"steps={steps} but commands has {n} steps")
+        steps, policy = n, None
+    _save_every(save, steps)
+    return _batch_rollout(
+        params, state0, cmd, policy, dt, t0, method=method, save=save, steps=steps, chunk=chunk
+    )
 
-        def one(p, s):
-            return rollout(p, s, policy, dt, method=method, save=save, steps=steps, t0=t0)
 
-        return jax.vmap(one, in_axes=(params_axes(params), 0))(params, state0)
+@dataclasses.dataclass(frozen=True)
+class _BatchLastPolicy(Policy):
+    """A per-vehicle policy applied to the component-first batch layout (vmap over the last
+    axis of every state leaf and memory leaf)."""
 
-    def one_cmd(p, s, c):
-        return rollout(p, s, c, dt, method=method, save=save, t0=t0)
+    policy: Policy
 
-    return jax.vmap(one_cmd, in_axes=(params_axes(params), 0, 0))(params, state0, commands)
+    def init(self, state0, t0):
+        return jax.vmap(lambda s: self.policy.init(s, t0), in_axes=-1, out_axes=-1)(state0)
+
+    def update(self, memory, t, state, dt):
+        def one(m, s):
+            return self.policy.update(m, t, s, dt)
+
+        return jax.vmap(one, in_axes=(-1, -1), out_axes=-1)(memory, state)
+
+    def __call__(self, memory, t, state):
+        def one(m, s):
+            return self.policy(m, t, s)
+
+        return jax.vmap(one, in_axes=(-1, -1), out_axes=-1)(memory, state)
+
+
+jax.tree_util.register_dataclass(_BatchLastPolicy, data_fields=["policy"], meta_fields=[])
+
+
+def _to_batch_last(params: Params) -> Params:
+    """Params with the batch axis last: batched leaves (N, ...) -> (..., N); shared leaves gain
+    a trailing axis of length 1, so every leaf broadcasts against (components, N) arrays."""
+    ndims = leaf_ndims()
+    leaves = {}
+    for name, nd in ndims.items():
+        leaf = getattr(params, name)
+        leaves[name] = jnp.moveaxis(leaf, 0, -1) if leaf.ndim > nd else leaf[..., None]
+    return Params(**leaves, terms=params.terms)
+
+
+def _block_rollout(params, state0, commands, policy, dt, t0, *, method, save, steps):
+    """One block of vehicles in the component-first layout (leading batch axis in and out)."""
+    # Inside the scan every array is component-first with the vehicles on the last axis, so
+    # each component is a contiguous row of vehicles and the step vectorises across them.
+    state = jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), state0)
+    if commands is not None:
+        commands = jnp.moveaxis(jnp.asarray(commands), 0, -1)  # (T, R, N)
+    if policy is not None:
+        policy = _BatchLastPolicy(policy)
+    out = _scan_rollout(
+        _to_batch_last(params),
+        state,
+        commands,
+        policy,
+        dt,
+        t0,
+        method=method,
+        save=save,
+        steps=steps,
+    )
+    return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), out)
+
+
+@functools.partial(jax.jit, static_argnames=("method", "save", "steps", "chunk"))
+def _batch_rollout(params, state0, commands, policy, dt, t0, *, method, save, steps, chunk):
+    run = functools.partial(_block_rollout, method=method, save=save, steps=steps)
+    n = jax.tree.leaves(state0)[0].shape[0]
+    if chunk is None or n <= chunk:
+        return run(params, state0, commands, policy, dt, t0)
+
+    # Blocks of `chunk` vehicles, one after another, so each block's working set stays in
+    # cache for the whole scan. The last block is padded with copies of the last vehicle.
+    blocks = -(-n // chunk)
+    pad = blocks * chunk - n
+
+    def split(x):
+        x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
+        return x.reshape((blocks, chunk) + x.shape[1:])
+
+    axes = params_axes(params)
+    batched = {k: getattr(params, k) for k in leaf_ndims() if getattr(axes, k) == 0}
+    xs = (
+        jax.tree.map(split, batched),
+        jax.tree.map(split, state0),
+        None if commands is None else split(jnp.asarray(commands)),
+    )
+
+    def one(block):
+        leaves, state, cmd = block
+        return run(params.replace(**leaves, terms=params.terms), state, cmd, policy, dt, t0)
+
+    out = jax.lax.map(one, xs)
+    return jax.tree.map(lambda x: x.reshape((blocks * chunk,) + x.shape[2:])[:n], out)
 
 
 def is_finite(state: State | EulerState) -> Array:

@@ -1,7 +1,9 @@
 """Rotor models: thrust and reaction torque from the geometry, rotor drag, gyroscopic torque,
 command saturation, first-order motor lag, and the allocation (mixer) matrix.
 
-Every function works on one vehicle: `w` is (R,) rotor speeds in rad/s.
+Every function works on one vehicle: `w` is (R,) rotor speeds in rad/s. The force model also
+accepts the component-first layout of `batch_rollout`'s scan, where each array gains trailing
+batch axes (`w` (R, N), vectors (3, N)) and parameter leaves broadcast against them.
 """
 
 from __future__ import annotations
@@ -50,8 +52,8 @@ def _balanced_dot(arm: Array, value: Array) -> Array:
     Mirror-symmetric terms then cancel exactly even when the compiler fuses multiply-adds,
     so a symmetric vehicle at hover feels exactly zero torque.
     """
-    positive = jnp.sum(jnp.maximum(arm, 0.0) * value, axis=-1)
-    negative = jnp.sum(jnp.maximum(-arm, 0.0) * value, axis=-1)
+    positive = jnp.sum(jnp.maximum(arm, 0.0) * value, axis=0)
+    negative = jnp.sum(jnp.maximum(-arm, 0.0) * value, axis=0)
     return positive - negative
 
 
@@ -69,26 +71,41 @@ def body_wrench(params: Params, w: Array, v_body: Array, omega: Array) -> tuple[
       rotor), reaction torques s_i k_torque w_i^2 about +z_B, and the rotors' gyroscopic torque.
     """
     r = params.rotor_positions  # (R, 3)
+    rx, ry, rz = r[:, 0], r[:, 1], r[:, 2]  # (R,)
     w2 = w * w
     thrust = params.k_thrust * w2  # (R,)
+    total = jnp.sum(thrust, axis=0)
+    zero = jnp.zeros_like(total)
     # sum_i r_i x (0, 0, T_i) = (sum y_i T_i, -sum x_i T_i, 0)
-    force = jnp.stack([jnp.zeros_like(thrust[0]), jnp.zeros_like(thrust[0]), jnp.sum(thrust)])
-    yaw = params.k_torque * _balanced_dot(params.rotor_directions, w2)
-    torque = jnp.stack([_balanced_dot(r[:, 1], thrust), -_balanced_dot(r[:, 0], thrust), yaw])
+    fx, fy, fz = zero, zero, total
+    tx = _balanced_dot(ry, thrust)
+    ty = -_balanced_dot(rx, thrust)
+    tz = params.k_torque * _balanced_dot(params.rotor_directions, w2)
 
     if params.terms.drag:
-        force = force - params.drag * v_body
+        fx = fx - params.drag[0] * v_body[0]
+        fy = fy - params.drag[1] * v_body[1]
+        fz = fz - params.drag[2] * v_body[2]
     if params.terms.rotor_drag:
-        v_rotor = v_body + jnp.cross(omega, r)  # (R, 3) air velocity at each rotor
-        h = -w[:, None] * params.rotor_drag * v_rotor  # (R, 3)
-        force = force + jnp.sum(h, axis=0)
-        torque = torque + jnp.sum(jnp.cross(r, h), axis=0)
+        p, q, rr = omega[0], omega[1], omega[2]
+        # Air velocity at each rotor, v_B + omega x r_i, and the drag H_i there: (R,) each.
+        kd = params.rotor_drag
+        hx = -w * kd[0] * (v_body[0] + q * rz - rr * ry)
+        hy = -w * kd[1] * (v_body[1] + rr * rx - p * rz)
+        hz = -w * kd[2] * (v_body[2] + p * ry - q * rx)
+        fx = fx + jnp.sum(hx, axis=0)
+        fy = fy + jnp.sum(hy, axis=0)
+        fz = fz + jnp.sum(hz, axis=0)
+        tx = tx + jnp.sum(ry * hz - rz * hy, axis=0)
+        ty = ty + jnp.sum(rz * hx - rx * hz, axis=0)
+        tz = tz + jnp.sum(rx * hy - ry * hx, axis=0)
     if params.terms.gyroscopic:
         # Rotor i spins about -s_i z_B (its reaction torque is +s_i about z_B), so the rotors'
         # angular momentum is h = -J_r sum_i s_i w_i e_z and the body feels -omega x h.
         spin = params.rotor_inertia * _balanced_dot(params.rotor_directions, w)
-        torque = torque + spin * jnp.stack([omega[1], -omega[0], jnp.zeros_like(omega[0])])
-    return force, torque
+        tx = tx + spin * omega[1]
+        ty = ty - spin * omega[0]
+    return jnp.stack([fx, fy, fz]), jnp.stack([tx, ty, tz])
 
 
 def allocation_matrix(params: Params) -> Array:

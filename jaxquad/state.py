@@ -3,8 +3,12 @@
 Conventions (see the README): world frame z up; body frame FLU; quaternions are body->world
 with the scalar last, ``(qx, qy, qz, qw)`` as in `scipy.spatial.transform.Rotation`; Euler
 angles are roll, pitch, yaw of the ZYX sequence, ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``.
-Every helper works on a single rotation; use `jax.vmap` for batches. All are safe to
-differentiate (no NaN gradients at the identity, at zero rate, or at gimbal lock).
+Every helper works on a single rotation; use `jax.vmap` for batches. The helpers used inside
+the equations of motion (`quat_multiply`, `quat_rotate`, `quat_to_matrix`, `quat_derivative`,
+`normalize_quat`, `euler_to_matrix`, `euler_rate_matrix`) also accept arrays whose component
+axis is first with trailing batch axes, ``(4, N)``, the layout `batch_rollout` uses inside its
+scan. All are safe to differentiate (no NaN gradients at the identity, at zero rate, or at
+gimbal lock).
 """
 
 from __future__ import annotations
@@ -85,6 +89,27 @@ for _cls in (State, EulerState):
     )
 
 
+def cross(a: Array, b: Array) -> Array:
+    """a x b over the first (component) axis; trailing axes broadcast."""
+    return jnp.stack(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
+def matvec(m: Array, v: Array) -> Array:
+    """m @ v for m (3, 3, ...) and v (3, ...); trailing axes broadcast.
+
+    Written out element by element so that XLA fuses it with its neighbours instead of
+    calling a matrix kernel on (3, 3) blocks.
+    """
+    return jnp.stack([m[i, 0] * v[0] + m[i, 1] * v[1] + m[i, 2] * v[2] for i in range(3)])
+
+
+def rmatvec(m: Array, v: Array) -> Array:
+    """m.T @ v for m (3, 3, ...) and v (3, ...); trailing axes broadcast."""
+    return jnp.stack([m[0, i] * v[0] + m[1, i] * v[1] + m[2, i] * v[2] for i in range(3)])
+
+
 def _safe_sqrt(x: Array) -> Array:
     """sqrt with a finite (zero) gradient at 0."""
     positive = x > 0
@@ -95,8 +120,8 @@ def quat_multiply(a: Array, b: Array) -> Array:
     """Hamilton product a (x) b of two (4,) scalar-last quaternions."""
     av, aw = a[:3], a[3]
     bv, bw = b[:3], b[3]
-    vec = aw * bv + bw * av + jnp.cross(av, bv)
-    return jnp.concatenate([vec, (aw * bw - jnp.dot(av, bv))[None]])
+    vec = aw * bv + bw * av + cross(av, bv)
+    return jnp.concatenate([vec, (aw * bw - jnp.sum(av * bv, axis=0))[None]])
 
 
 def quat_conjugate(q: Array) -> Array:
@@ -105,7 +130,7 @@ def quat_conjugate(q: Array) -> Array:
 
 def normalize_quat(q: Array) -> Array:
     """q / |q| (a quaternion of zero norm is returned unchanged)."""
-    n2 = jnp.sum(q * q, axis=-1, keepdims=True)
+    n2 = jnp.sum(q * q, axis=0, keepdims=True)
     return q / jnp.where(n2 > 0, jnp.sqrt(jnp.where(n2 > 0, n2, 1.0)), 1.0)
 
 
@@ -124,8 +149,8 @@ def quat_to_matrix(q: Array) -> Array:
 def quat_rotate(q: Array, v: Array) -> Array:
     """Rotate the (3,) vector v from body to world by the unit quaternion q."""
     qv, qw = q[:3], q[3]
-    t = 2.0 * jnp.cross(qv, v)
-    return v + qw * t + jnp.cross(qv, t)
+    t = 2.0 * cross(qv, v)
+    return v + qw * t + cross(qv, t)
 
 
 def matrix_to_quat(m: Array) -> Array:
@@ -241,8 +266,8 @@ def euler_rate_matrix(euler: Array) -> Array:
 def quat_derivative(q: Array, omega: Array) -> Array:
     """dq/dt = q (x) (omega, 0) / 2 for body rates omega and a body->world quaternion q."""
     qv, qw = q[:3], q[3]
-    vec = 0.5 * (qw * omega + jnp.cross(qv, omega))
-    return jnp.concatenate([vec, (-0.5 * jnp.dot(qv, omega))[None]])
+    vec = 0.5 * (qw * omega + cross(qv, omega))
+    return jnp.concatenate([vec, (-0.5 * jnp.sum(qv * omega, axis=0))[None]])
 
 
 def to_euler_state(state: State) -> EulerState:

@@ -238,11 +238,24 @@ def test_batch_rollout_equals_vmap_of_rollout():
     )
     one = jq.rollout(one_params, jax.tree.map(lambda x: x[3], s0), commands[3], 1e-3)
     np.testing.assert_allclose(got.pos[3], one.pos, rtol=1e-12, atol=1e-13)
+    # Running the batch in blocks (the last one padded) changes nothing.
+    for chunk in (2, 3):
+        blocked = jq.batch_rollout(batched, s0, commands, 1e-3, chunk=chunk)
+        jax.tree.map(
+            lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=1e-13), blocked, got
+        )
     # Shared parameters broadcast; a policy is shared too.
     shared = jq.batch_rollout(p, s0, commands, 1e-3, save="final")
     assert shared.pos.shape == (n, 3)
-    pol = jq.batch_rollout(p, s0, lambda t, s: jnp.full(4, 1790.0), 1e-3, steps=50, save="final")
+    policy = SampleAndHold(jnp.full(4, 1790.0), jnp.asarray(50.0), 5)
+    pol = jq.batch_rollout(batched, s0, policy, 1e-3, steps=50, save="final")
     assert pol.pos.shape == (n, 3)
+    ref = jax.vmap(
+        lambda pp, s: jq.rollout(pp, s, policy, 1e-3, steps=50, save="final"), in_axes=(axes, 0)
+    )(batched, s0)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-13), pol, ref)
+    blocked = jq.batch_rollout(batched, s0, policy, 1e-3, steps=50, save="final", chunk=2)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=1e-13), blocked, pol)
 
 
 def test_a_diverging_vehicle_is_flagged_and_does_not_disturb_the_others():
@@ -255,8 +268,8 @@ def test_a_diverging_vehicle_is_flagged_and_does_not_disturb_the_others():
     assert flags.shape == (3, 101)
     assert flags[0].all() and flags[2].all() and not flags[1, -1]
     alone = jq.rollout(p, jq.hover_state(p), commands[0], 1e-3)
-    np.testing.assert_array_equal(out.pos[0], alone.pos)
-    np.testing.assert_array_equal(out.pos[2], alone.pos)
+    np.testing.assert_allclose(out.pos[0], alone.pos, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(out.pos[2], alone.pos, rtol=0, atol=1e-15)
 
 
 def test_no_recompilation_for_new_values():
