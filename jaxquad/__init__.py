@@ -92,3 +92,55 @@ __all__ = [
     "to_quat_state",
     "write_params_toml",
 ]
+
+# The single-track car, momentum-theory sizing, and motors and batteries.
+from jaxquad import ground, motor, sizing  # noqa: E402
+from jaxquad.ground import (  # noqa: E402
+    CarCommand,
+    CarForces,
+    CarParams,
+    CarState,
+    CarTrajectory,
+    car_forces,
+    car_state,
+    lecture_car,
+    make_car,
+    simulate_car,
+)
+from jaxquad.motor import (  # noqa: E402
+    Battery,
+    BrushlessMotor,
+    electrical_energy,
+    endurance,
+    hover_electrical_power,
+    make_battery,
+    make_motor,
+    rotor_electrical_power,
+)
+from jaxquad.sizing import Sizing, size_multirotor  # noqa: E402
+
+__all__ += [
+    "Battery",
+    "BrushlessMotor",
+    "CarCommand",
+    "CarForces",
+    "CarParams",
+    "CarState",
+    "CarTrajectory",
+    "Sizing",
+    "car_forces",
+    "car_state",
+    "electrical_energy",
+    "endurance",
+    "ground",
+    "hover_electrical_power",
+    "lecture_car",
+    "make_battery",
+    "make_car",
+    "make_motor",
+    "motor",
+    "rotor_electrical_power",
+    "simulate_car",
+    "size_multirotor",
+    "sizing",
+]

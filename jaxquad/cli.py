@@ -123,6 +123,11 @@ def _build_parser() -> argparse.ArgumentParser:
         description="List the preset vehicles and their sources.",
     )
     pre.set_defaults(func=_cmd_presets)
+
+    from jaxquad.cli_seed import add_ground_parser, add_size_parser
+
+    add_ground_parser(sub)
+    add_size_parser(sub)
     return parser
 
 

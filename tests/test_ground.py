@@ -1,0 +1,530 @@
+"""The single-track car: the lecture's cases against an independent derivation, closed forms,
+the energy equation, kinematics, gradients, batching, and the `jaxquad ground` command."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxquad
+from jaxquad.cli import main
+from jaxquad.errors import UserError
+from jaxquad.ground import (
+    LECTURE_CAR,
+    LECTURE_CASES,
+    LECTURE_TURN_RADIUS,
+    CarCommand,
+    car_derivative,
+    car_forces,
+    car_state,
+    kinetic_energy,
+    lecture_car,
+    make_car,
+    ramp_schedule,
+    simulate_car,
+    steer_for_radius,
+    turn_radius,
+    wheel_power,
+)
+
+KMH = 1 / 3.6
+M, IZ, L, A, RW = 1300.0, 2500.0, 2.5, 1.3, 0.3367
+TAN = 0.125  # the lecture's curve: tan(delta) = L / 20 m
+COLUMNS = "t,x,y,yaw,v,yaw_rate,steer,F_traction,F_front,F_rear,motor_torque".split(",")
+
+
+def cmd(accel: float = 0.0, steer_rate: float = 0.0) -> CarCommand:
+    return CarCommand(accel=jnp.asarray(accel), steer_rate=jnp.asarray(steer_rate))
+
+
+# --------------------------------------------------------------------------- reference
+
+
+def _cross(p: np.ndarray, f: np.ndarray) -> float:
+    return float(p[0] * f[1] - p[1] * f[0])
+
+
+def reference_forces(
+    v: float,
+    vdot: float,
+    delta_of_t,
+    *,
+    m: float = M,
+    iz: float = IZ,
+    l: float = L,
+    a: float = A,
+    rw: float = RW,
+    jw: float = 0.0,
+) -> tuple[float, float, float, float]:
+    """(F_t, F_f, F_r, M_w) from first principles with numpy, independently of jaxquad.
+
+    The yaw rate comes from the front wheel's no-slip condition, solved as a linear equation;
+    its derivative by a central difference in time; the CG acceleration by transporting the
+    rear axle's acceleration along the rigid body; the forces from Newton-Euler written with
+    2D cross products and solved with np.linalg.solve.
+    """
+
+    def rate(t: float) -> float:
+        vt = v + vdot * t
+        d = delta_of_t(t)
+        # front-axle velocity (vt, r l) is parallel to (cos d, sin d): vt sin d - r l cos d = 0
+        return float(np.linalg.solve([[l * math.cos(d)]], [vt * math.sin(d)])[0])
+
+    delta = delta_of_t(0.0)
+    r = rate(0.0)
+    h = 1e-4
+    rdot = (rate(h) - rate(-h)) / (2 * h)  # exact for linear v and delta, to rounding
+    # Rear axle point O: velocity v e_x in the turning frame, so a_O = (vdot, v r).
+    a_o = np.array([vdot, v * r])
+    r_cg = np.array([a, 0.0])
+    # a_cg = a_O + alpha x r_OC - omega^2 r_OC (planar rigid body)
+    a_cg = a_o + rdot * np.array([-r_cg[1], r_cg[0]]) - r * r * r_cg
+    e_front = np.array([-math.sin(delta), math.cos(delta)])  # front lateral direction
+    p_front = np.array([l, 0.0]) - r_cg
+    p_rear = np.array([0.0, 0.0]) - r_cg
+    # Unknowns (F_t, F_f, F_r): force on the rear (F_t, F_r), on the front F_f e_front.
+    matrix = np.array(
+        [
+            [1.0, e_front[0], 0.0],
+            [0.0, e_front[1], 1.0],
+            [
+                _cross(p_rear, np.array([1.0, 0.0])),
+                _cross(p_front, e_front),
+                _cross(p_rear, np.array([0.0, 1.0])),
+            ],
+        ]
+    )
+    rhs = np.array([m * a_cg[0], m * a_cg[1], iz * rdot])
+    ft, ff, fr = np.linalg.solve(matrix, rhs)
+    return ft, ff, fr, ft * rw + jw * vdot / rw
+
+
+def lecture_delta() -> float:
+    return math.atan(L / LECTURE_TURN_RADIUS)
+
+
+# --------------------------------------------------------------------------- the lecture
+
+
+def test_lecture_preset_and_curve():
+    car = lecture_car(jnp.float64)
+    assert float(car.mass) == M and float(car.yaw_inertia) == IZ
+    assert float(car.wheelbase) == L and float(car.cg_to_rear) == A
+    assert float(car.wheel_radius) == RW and float(car.wheel_inertia) == 0.0
+    delta = steer_for_radius(car.wheelbase, LECTURE_TURN_RADIUS)
+    assert float(jnp.tan(delta)) == pytest.approx(TAN, rel=1e-15)
+    assert float(turn_radius(car.wheelbase, delta)) == pytest.approx(20.0, rel=1e-14)
+
+
+@pytest.mark.parametrize("name", list(LECTURE_CASES))
+def test_lecture_cases_match_independent_derivation(name):
+    kmh, accel, until = LECTURE_CASES[name]
+    car = lecture_car(jnp.float64)
+    delta = lecture_delta()
+    speeds = [kmh * KMH] if until is None else np.linspace(kmh, until, 9)[:-1] * KMH
+    for v in speeds:
+        f = car_forces(car, car_state(speed=v, steer=delta), cmd(accel))
+        ref = reference_forces(v, accel, lambda t: delta)
+        got = (f.traction, f.front, f.rear, f.motor_torque)
+        scale = abs(ref[1])
+        for g, e in zip(got, ref, strict=True):
+            assert float(g) == pytest.approx(e, rel=1e-9, abs=1e-9 * scale)
+
+
+def test_lecture_cases_hand_numbers():
+    """The lecture's cases from the closed forms of the module docstring, by hand."""
+    car = lecture_car(jnp.float64)
+    delta = lecture_delta()
+    cos = math.cos(delta)
+    for kmh in (80.0, 120.0):
+        v = kmh * KMH
+        f = car_forces(car, car_state(speed=v, steer=delta), cmd())
+        assert float(f.traction) == 0.0  # exactly: the centripetal terms cancel analytically
+        assert float(f.motor_torque) == 0.0
+        assert float(f.front) == pytest.approx(M * A * v**2 * TAN / (L**2 * cos), rel=1e-12)
+        assert float(f.rear) == pytest.approx(M * (L - A) * v**2 * TAN / L**2, rel=1e-12)
+    f80 = car_forces(car, car_state(speed=80 * KMH, steer=delta), cmd())
+    assert float(f80.front) == pytest.approx(16821.2538, rel=1e-8)
+    assert float(f80.rear) == pytest.approx(15407.4074, rel=1e-8)
+    # Accelerating: F_t = A (m + (I_z + m a^2) tan^2 / l^2), the same at every speed.
+    traction = 9.82 * (M + (IZ + M * A**2) * TAN**2 / L**2)
+    assert traction == pytest.approx(12881.31135, rel=1e-12)
+    for kmh in (80.0, 100.0, 119.0):
+        f = car_forces(car, car_state(speed=kmh * KMH, steer=delta), cmd(9.82))
+        assert float(f.traction) == pytest.approx(traction, rel=1e-12)
+        assert float(f.motor_torque) == pytest.approx(traction * RW, rel=1e-12)
+
+
+def test_constant_speed_traction_is_zero_on_any_curve():
+    car = lecture_car(jnp.float64)
+    for v, delta in [(3.0, 0.05), (30.0, 0.3), (10.0, -0.7), (0.5, 1.2)]:
+        f = car_forces(car, car_state(speed=v, steer=delta), cmd())
+        assert abs(float(f.traction)) <= 1e-12 * abs(float(f.front))
+        assert abs(float(f.front)) > 0
+
+
+def test_steering_while_driving_matches_reference_and_wheel_inertia():
+    car = make_car(**dict(LECTURE_CAR, wheel_inertia=1.7), dtype=jnp.float64)
+    state = car_state(speed=12.0, steer=0.2)
+    f = car_forces(car, state, cmd(accel=-2.5, steer_rate=0.4))
+    ref = reference_forces(12.0, -2.5, lambda t: 0.2 + 0.4 * t, jw=1.7)
+    for g, e in zip((f.traction, f.front, f.rear, f.motor_torque), ref, strict=True):
+        assert float(g) == pytest.approx(e, rel=1e-7)
+    assert float(f.motor_torque) == pytest.approx(
+        float(f.traction) * RW + 1.7 * (-2.5) / RW, rel=1e-12
+    )
+
+
+# --------------------------------------------------------------------------- energy
+
+
+def test_energy_equation_pointwise():
+    """dE/dt along the motion equals the power at the wheels, for any state and command."""
+    car = make_car(**dict(LECTURE_CAR, wheel_inertia=2.0), dtype=jnp.float64)
+    body = car.replace(wheel_inertia=0.0)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        v, delta, yaw = rng.uniform(1, 40), rng.uniform(-0.6, 0.6), rng.uniform(-3, 3)
+        command = cmd(rng.uniform(-5, 5), rng.uniform(-0.5, 0.5))
+        state = car_state(speed=v, steer=delta, yaw=yaw, x=1.0, y=-2.0)
+        _, de_dt = jax.jvp(
+            lambda s: kinetic_energy(car, s), (state,), (car_derivative(car, state, command),)
+        )
+        power = wheel_power(car, state, command)
+        forces = car_forces(car, state, command)
+        assert float(de_dt) == pytest.approx(float(power), rel=1e-10, abs=1e-8)
+        # and the traction power alone balances the body's kinetic energy (no wheel inertia)
+        _, de_body = jax.jvp(
+            lambda s: kinetic_energy(body, s), (state,), (car_derivative(car, state, command),)
+        )
+        assert float(de_body) == pytest.approx(float(forces.traction) * v, rel=1e-10, abs=1e-8)
+
+
+def test_energy_equation_along_a_run():
+    """E(T) - E(0) = integral of the wheel power over a run that accelerates and steers."""
+    car = make_car(**dict(LECTURE_CAR, wheel_inertia=1.2), dtype=jnp.float64)
+    steps, dt = 4000, 1e-3
+    t = np.arange(steps) * dt
+    commands = CarCommand(
+        accel=jnp.asarray(np.where(t < 2.0, 3.0, -1.5)),
+        steer_rate=jnp.asarray(0.2 * np.cos(2.0 * t)),
+    )
+    run = simulate_car(car, car_state(speed=10.0, steer=0.05), commands, dt)
+    energy = jax.vmap(kinetic_energy, in_axes=(None, 0))(car, run.state)
+    # power over each step from the exact state at both ends and the step's command
+    held = jax.tree.map(lambda c: jnp.concatenate([c, c[-1:]]), commands)
+    power_start = jax.vmap(wheel_power, in_axes=(None, 0, 0))(car, run.state, held)[:-1]
+    power_end = jax.vmap(wheel_power, in_axes=(None, 0, 0))(
+        car, jax.tree.map(lambda x: x[1:], run.state), commands
+    )
+    work = float(jnp.sum(0.5 * dt * (power_start + power_end)))
+    change = float(energy[-1] - energy[0])
+    assert change == pytest.approx(work, rel=1e-5)
+
+
+# --------------------------------------------------------------------------- kinematics
+
+
+def test_constant_curve_keeps_the_rear_axle_on_its_circle():
+    car = lecture_car(jnp.float64)
+    v, delta = 80 * KMH, lecture_delta()
+    lap = 2 * math.pi * LECTURE_TURN_RADIUS / v
+    steps = 2000
+    commands = CarCommand(accel=jnp.zeros(steps), steer_rate=jnp.zeros(steps))
+    run = simulate_car(car, car_state(speed=v, steer=delta), commands, lap / steps)
+    radius = np.hypot(np.asarray(run.state.x), np.asarray(run.state.y) - LECTURE_TURN_RADIUS)
+    np.testing.assert_allclose(radius, LECTURE_TURN_RADIUS, rtol=1e-9)
+    assert float(run.t[-1]) == pytest.approx(lap, rel=1e-13)
+    assert float(run.state.yaw[-1]) == pytest.approx(2 * math.pi, rel=1e-12)
+    assert abs(float(run.state.x[-1])) < 1e-8 and abs(float(run.state.y[-1])) < 1e-8
+    np.testing.assert_allclose(run.forces.front, run.forces.front[0], rtol=1e-12)
+
+
+def test_rk4_error_falls_as_dt4():
+    """Position after a steering manoeuvre against a fine reference: slope 4 in log-log."""
+    car = lecture_car(jnp.float64)
+    state0 = car_state(speed=15.0, steer=0.0)
+    duration, slots = 2.0, 4096
+    commands = CarCommand(accel=jnp.full(slots, 1.0), steer_rate=jnp.full(slots, 0.3))
+
+    def final(steps):
+        # n steps of duration / n, then zero-length steps (exact no-ops): one compilation.
+        dts = np.where(np.arange(slots) < steps, duration / steps, 0.0)
+        run = simulate_car(car, state0, commands, jnp.asarray(dts))
+        return np.array([run.state.x[-1], run.state.y[-1]])
+
+    reference = final(slots)
+    ns = np.array([16, 32, 64])
+    errors = np.array([np.linalg.norm(final(n) - reference) for n in ns])
+    slope = np.polyfit(np.log(duration / ns), np.log(errors), 1)[0]
+    assert 3.7 < slope < 4.3, (slope, errors)
+
+
+def test_speed_is_integrated_exactly_through_the_ramp():
+    speed, until = 80 * KMH, 120 * KMH
+    dts, accels = ramp_schedule(speed, 9.82, until, 3.0, 0.01)
+    switch = (until - speed) / 9.82
+    grid = np.concatenate([[0.0], np.cumsum(dts)])
+    assert grid[-1] == pytest.approx(3.0, abs=1e-12)
+    assert np.min(np.abs(grid - switch)) < 1e-12  # the switch is a sample
+    assert np.all(accels[grid[1:] <= switch + 1e-12] == 9.82)
+    assert np.all(accels[grid[1:] > switch + 1e-12] == 0.0)
+    car = lecture_car(jnp.float64)
+    commands = CarCommand(jnp.asarray(accels), jnp.zeros(len(dts)))
+    run = simulate_car(car, car_state(speed=speed, steer=lecture_delta()), commands, dts)
+    expected = np.minimum(speed + 9.82 * grid, until)
+    np.testing.assert_allclose(run.state.speed, expected, rtol=1e-13)
+
+
+def test_ramp_schedule_edges():
+    dts, accels = ramp_schedule(10.0, 0.0, None, 1.005, 0.01)
+    assert len(dts) == 101 and dts[-1] == pytest.approx(0.005) and np.all(accels == 0)
+    dts, accels = ramp_schedule(10.0, 2.0, None, 1.0, 0.1)
+    assert len(dts) == 10 and np.all(accels == 2.0)
+    dts, accels = ramp_schedule(10.0, -2.0, 9.0, 1.0, 0.1)  # braking, reached at 0.5 s
+    assert len(dts) == 10 and np.all(accels[:5] == -2.0) and np.all(accels[5:] == 0.0)
+
+
+# --------------------------------------------------------------------------- JAX behaviour
+
+
+def test_gradients_match_finite_differences():
+    car = lecture_car(jnp.float64)
+    delta = lecture_delta()
+
+    def traction_and_front(p):
+        car_p = car.replace(
+            mass=p[0], yaw_inertia=p[1], cg_to_rear=p[2], wheelbase=p[3], wheel_radius=p[4]
+        )
+        f = car_forces(car_p, car_state(speed=25.0, steer=delta), cmd(9.82))
+        return jnp.stack([f.traction, f.front, f.rear, f.motor_torque])
+
+    traction_and_front = jax.jit(traction_and_front)
+    p0 = jnp.array([M, IZ, A, L, RW])
+    jac = jax.jit(jax.jacfwd(traction_and_front))(p0)
+    jac_rev = jax.jit(jax.jacrev(traction_and_front))(p0)
+    np.testing.assert_allclose(jac, jac_rev, rtol=1e-12)
+    for i in range(5):
+        h = 1e-6 * float(p0[i])
+        e = jnp.zeros(5).at[i].set(h)
+        fd = (traction_and_front(p0 + e) - traction_and_front(p0 - e)) / (2 * h)
+        np.testing.assert_allclose(jac[:, i], fd, rtol=1e-6, atol=1e-6)
+
+
+def test_gradient_through_a_rollout():
+    car = lecture_car(jnp.float64)
+    steps = 200
+    commands = CarCommand(accel=jnp.full(steps, 2.0), steer_rate=jnp.full(steps, 0.05))
+
+    def end_y(speed, wheelbase):
+        c = car.replace(wheelbase=wheelbase)
+        run = simulate_car(c, car_state(speed=speed, steer=0.1), commands, 0.01)
+        return run.state.y[-1] + 1e-4 * run.forces.front[-1]
+
+    end_y = jax.jit(end_y)
+    g = jax.jit(jax.grad(end_y, argnums=(0, 1)))(20.0, 2.5)
+    for i, x0 in enumerate((20.0, 2.5)):
+        h = 1e-6 * x0
+        args_p = [20.0, 2.5]
+        args_m = [20.0, 2.5]
+        args_p[i] += h
+        args_m[i] -= h
+        fd = (end_y(*args_p) - end_y(*args_m)) / (2 * h)
+        assert float(g[i]) == pytest.approx(float(fd), rel=1e-6)
+
+
+def test_vmap_over_cars_and_states():
+    base = lecture_car(jnp.float64)
+    masses = jnp.array([900.0, 1300.0, 2000.0])
+    cars = jax.tree.map(lambda x: jnp.broadcast_to(x, (3,)), base).replace(mass=masses)
+    speeds = jnp.array([10.0, 20.0, 30.0])
+    states = jax.vmap(lambda v: car_state(speed=v, steer=0.125))(speeds)
+    commands = CarCommand(jnp.array([0.0, 1.0, 2.0]), jnp.zeros(3))
+    batched = jax.vmap(car_forces)(cars, states, commands)
+    for i in range(3):
+        one = car_forces(
+            base.replace(mass=masses[i]),
+            car_state(speed=float(speeds[i]), steer=0.125),
+            cmd(float(commands.accel[i])),
+        )
+        for name in ("traction", "front", "rear", "motor_torque"):
+            assert float(getattr(batched, name)[i]) == pytest.approx(float(getattr(one, name)))
+    steps = 50
+    runs = jax.vmap(simulate_car, in_axes=(0, 0, None, None))(
+        cars, states, CarCommand(jnp.ones(steps), jnp.zeros(steps)), 0.01
+    )
+    assert runs.state.x.shape == (3, steps + 1)
+
+
+def test_simulate_car_compiles_once():
+    car = lecture_car(jnp.float64)
+    steps = 30
+    commands = CarCommand(jnp.zeros(steps), jnp.zeros(steps))
+    simulate_car(car, car_state(speed=10.0, steer=0.1), commands, 0.01)
+    size = simulate_car._cache_size()
+    simulate_car(car.replace(mass=1500.0), car_state(speed=12.0, steer=0.2), commands, 0.02)
+    simulate_car(
+        car, car_state(speed=5.0, steer=0.0), CarCommand(jnp.ones(steps), commands.accel), 0.03
+    )
+    assert simulate_car._cache_size() == size
+
+
+def test_float32():
+    car = lecture_car(jnp.float32)
+    state = car_state(speed=80 * KMH, steer=lecture_delta(), dtype=jnp.float32)
+    f = car_forces(car, state, CarCommand(jnp.float32(9.82), jnp.float32(0.0)))
+    assert f.front.dtype == jnp.float32
+    ref = reference_forces(80 * KMH, 9.82, lambda t: lecture_delta())
+    for g, e in zip((f.traction, f.front, f.rear, f.motor_torque), ref, strict=True):
+        assert float(g) == pytest.approx(e, rel=1e-5)
+
+
+def test_public_names():
+    assert jaxquad.lecture_car is lecture_car and jaxquad.simulate_car is simulate_car
+    assert jaxquad.CarParams is type(lecture_car())
+
+
+def test_make_car_refuses_bad_values():
+    with pytest.raises(UserError, match="parameter 'cg_to_rear'"):
+        make_car(**dict(LECTURE_CAR, cg_to_rear=2.5))
+    with pytest.raises(UserError, match="parameter 'mass'"):
+        make_car(**dict(LECTURE_CAR, mass=0.0))
+    with pytest.raises(UserError, match="parameter 'wheel_inertia'"):
+        make_car(**dict(LECTURE_CAR, wheel_inertia=-1.0))
+    with pytest.raises(UserError, match="parameter 'yaw_inertia'"):
+        make_car(**dict(LECTURE_CAR, yaw_inertia=float("nan")))
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def run_cli(argv: list[object]) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main([str(a) for a in argv])
+    return rc, out.getvalue(), err.getvalue()
+
+
+def read_csv(path: Path) -> dict[str, np.ndarray]:
+    header = path.read_text().splitlines()[0].split(",")
+    assert header == COLUMNS
+    data = np.loadtxt(path, delimiter=",", skiprows=1)
+    return {name: data[:, i] for i, name in enumerate(header)}
+
+
+CAR_OPTIONS = [
+    "--mass", M, "--yaw-inertia", IZ, "--wheelbase", L, "--cg-to-rear", A, "--wheel-radius", RW,
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("name", list(LECTURE_CASES))
+def test_cli_lecture_cases(tmp_path, name):
+    kmh, accel, until = LECTURE_CASES[name]
+    out = tmp_path / "car.csv"
+    argv = ["ground", *CAR_OPTIONS, "--turn-radius", 20, "--speed-kmh", kmh, "--out", out]
+    if accel:
+        argv += ["--accel", accel, "--until-kmh", until]
+    rc, stdout, err = run_cli(argv)
+    assert (rc, err) == (0, ""), err
+    assert "F_front" in stdout
+    col = read_csv(out)
+    delta = lecture_delta()
+    np.testing.assert_allclose(col["steer"], delta, rtol=1e-15)
+    np.testing.assert_allclose(col["yaw_rate"], col["v"] * TAN / L, rtol=1e-14)
+    final = (until if until else kmh) * KMH
+    lap = 2 * math.pi * 20.0 / final
+    switch = (final - kmh * KMH) / accel if accel else 0.0
+    assert col["t"][-1] == pytest.approx(switch + lap, rel=1e-12)  # default duration
+    np.testing.assert_allclose(np.hypot(col["x"], col["y"] - 20.0), 20.0, rtol=1e-8)  # on the curve
+    for k in range(0, len(col["t"]), 37):
+        row_accel = accel if col["t"][k] < switch - 1e-12 else 0.0
+        ref = reference_forces(col["v"][k], row_accel, lambda t: delta)
+        got = [col[c][k] for c in ("F_traction", "F_front", "F_rear", "motor_torque")]
+        np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-6)
+
+
+def test_cli_preset_override_and_plot(tmp_path):
+    out, png = tmp_path / "car.csv", tmp_path / "car.png"
+    rc, _, err = run_cli(
+        ["ground", "--preset", "lecture", "--wheel-inertia", 1.5, "--steer-deg", 5.0,
+         "--speed-kmh", 50, "--accel", 2.0, "--duration", 1.0, "--dt", 0.05,
+         "--out", out, "--plot", png]
+    )  # fmt: skip
+    assert (rc, err) == (0, ""), err
+    assert png.stat().st_size > 10_000
+    col = read_csv(out)
+    assert len(col["t"]) == 21 and col["t"][-1] == pytest.approx(1.0)
+    assert col["v"][-1] == pytest.approx(50 * KMH + 2.0, rel=1e-13)
+    np.testing.assert_allclose(col["steer"], math.radians(5.0), rtol=1e-15)
+    np.testing.assert_allclose(col["motor_torque"], col["F_traction"] * RW + 1.5 * 2.0 / RW)
+
+
+@pytest.mark.parametrize(
+    "extra, option",
+    [
+        (["--until-kmh", 100], "--until-kmh"),
+        (["--accel", 2, "--until-kmh", 60], "--until-kmh"),
+        (["--accel", -2, "--until-kmh", 100], "--until-kmh"),
+        (["--accel", 0], "--accel"),
+        (["--accel", -10, "--duration", 5], "--accel"),
+        (["--accel", 1], "--duration"),
+        (["--cg-to-rear", 2.5], "--cg-to-rear"),
+        (["--cg-to-rear", 0], "--cg-to-rear"),
+        (["--mass", -1], "--mass"),
+        (["--mass", "nan"], "--mass"),
+        (["--mass", "heavy"], "--mass"),
+        (["--yaw-inertia", 0], "--yaw-inertia"),
+        (["--wheelbase", "inf"], "--wheelbase"),
+        (["--wheel-radius", 0], "--wheel-radius"),
+        (["--wheel-inertia", -0.1], "--wheel-inertia"),
+        (["--steer-deg", 8], "--steer-deg"),
+        (["--steer-deg", 95], "--steer-deg"),
+        (["--turn-radius", 0], "--turn-radius"),
+        (["--speed-kmh", -80], "--speed-kmh"),
+        (["--duration", 0], "--duration"),
+        (["--dt", 10, "--duration", 1], "--dt"),
+        (["--dt", 1e-9], "--dt"),
+        (["--plot", "car.jpg"], "--plot"),
+        (["--preset", "sports"], "--preset"),
+    ],
+)
+def test_cli_refuses_bad_options(tmp_path, extra, option):
+    base = {"--preset": "lecture", "--turn-radius": 20, "--speed-kmh": 80}
+    argv = ["ground"]
+    for key, value in base.items():
+        if key not in extra:
+            argv += [key, value]
+    argv += [*extra, "--out", tmp_path / "car.csv"]
+    rc, out, err = run_cli(argv)
+    assert rc == 2
+    assert len(err.strip().splitlines()) == 1 and option in err, err
+    assert "Traceback" not in err
+    assert not (tmp_path / "car.csv").exists()
+
+
+@pytest.mark.parametrize(
+    "argv, option",
+    [
+        (["--turn-radius", 20, "--speed-kmh", 80], "--mass"),
+        (["--preset", "lecture", "--speed-kmh", 80], "--turn-radius"),
+        (["--preset", "lecture", "--turn-radius", 20], "--speed-kmh"),
+    ],
+)
+def test_cli_requires_options(tmp_path, argv, option):
+    rc, _, err = run_cli(["ground", *argv, "--out", tmp_path / "car.csv"])
+    assert rc == 2 and option in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_cli_refuses_bad_out(tmp_path):
+    rc, _, err = run_cli(
+        ["ground", "--preset", "lecture", "--turn-radius", 20, "--speed-kmh", 80,
+         "--out", tmp_path / "car.npz"]
+    )  # fmt: skip
+    assert rc == 2 and "--out" in err
