@@ -102,7 +102,8 @@ def step(
       params: the vehicle.
       state: `State` or `EulerState`.
       command: (R,) rotor speed commands held over the step, or a memoryless function
-        ``f(t, state) -> (R,)`` evaluated at every stage.
+        ``f(t, state) -> (R,)`` evaluated at every stage, or a `Policy` started afresh at t
+        (for a policy with memory over many steps use `rollout`).
       dt: step length, s.
       method: "rk4" or "euler".
       t: time at the start of the step (for a function command).
