@@ -144,3 +144,59 @@ __all__ += [
     "size_multirotor",
     "sizing",
 ]
+
+# Reference trajectories and inverse dynamics (differential flatness).
+from jaxquad import flatness, trajectory  # noqa: E402
+from jaxquad.flatness import (  # noqa: E402
+    FeedforwardPolicy,
+    FeedforwardTable,
+    InverseDynamics,
+    feedforward_commands,
+    feedforward_table,
+    inverse_dynamics,
+    inverse_dynamics_at,
+    reference_states,
+    rotor_command,
+)
+from jaxquad.trajectory import (  # noqa: E402
+    Circle,
+    FlatOutput,
+    Hover,
+    Lemniscate,
+    Line,
+    MinSnap,
+    Trajectory,
+    circle,
+    hover,
+    lemniscate,
+    line,
+    min_snap,
+    rest_to_rest,
+)
+
+__all__ += [
+    "Circle",
+    "FeedforwardPolicy",
+    "FeedforwardTable",
+    "FlatOutput",
+    "Hover",
+    "InverseDynamics",
+    "Lemniscate",
+    "Line",
+    "MinSnap",
+    "Trajectory",
+    "circle",
+    "feedforward_commands",
+    "feedforward_table",
+    "flatness",
+    "hover",
+    "inverse_dynamics",
+    "inverse_dynamics_at",
+    "lemniscate",
+    "line",
+    "min_snap",
+    "reference_states",
+    "rest_to_rest",
+    "rotor_command",
+    "trajectory",
+]

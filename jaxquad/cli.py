@@ -128,6 +128,10 @@ def _build_parser() -> argparse.ArgumentParser:
 
     add_ground_parser(sub)
     add_size_parser(sub)
+
+    from jaxquad.cli_track import add_track_parser
+
+    add_track_parser(sub)
     return parser
 
 
