@@ -200,3 +200,46 @@ __all__ += [
     "rotor_command",
     "trajectory",
 ]
+
+# Controllers as policies, control allocation, linearisation and LQR.
+from jaxquad import control  # noqa: E402
+from jaxquad.control import (  # noqa: E402
+    SE3,
+    Cascaded,
+    LQRHover,
+    Mixer,
+    PDHover,
+    SampleAndHold,
+    allocate,
+    error_state,
+    linearize,
+    lqr,
+    make_cascaded,
+    make_controller,
+    make_lqr_hover,
+    make_mixer,
+    make_pd_hover,
+    make_se3,
+    sample_and_hold,
+)
+
+__all__ += [
+    "Cascaded",
+    "LQRHover",
+    "Mixer",
+    "PDHover",
+    "SE3",
+    "SampleAndHold",
+    "allocate",
+    "control",
+    "error_state",
+    "linearize",
+    "lqr",
+    "make_cascaded",
+    "make_controller",
+    "make_lqr_hover",
+    "make_mixer",
+    "make_pd_hover",
+    "make_se3",
+    "sample_and_hold",
+]

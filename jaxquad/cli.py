@@ -69,10 +69,11 @@ def _build_parser() -> argparse.ArgumentParser:
 
     sim = sub.add_parser(
         "simulate",
-        help="simulate one vehicle open loop and write its trajectory",
-        description="Simulate one vehicle under a built-in scenario or a control file and "
-        "write the trajectory CSV (t, x, y, z, vx, vy, vz, qx, qy, qz, qw, p, q, r, w1..wR, "
-        "roll, pitch, yaw) or an NPZ with the same names.",
+        help="simulate one vehicle, open or closed loop, and write its trajectory",
+        description="Simulate one vehicle under a built-in scenario, a control file or a "
+        "controller (closed loop, see --controller) and write the trajectory CSV (t, x, y, "
+        "z, vx, vy, vz, qx, qy, qz, qw, p, q, r, w1..wR, roll, pitch, yaw) or an NPZ with the "
+        "same names.",
     )
     _add_vehicle_options(sim)
     source = sim.add_mutually_exclusive_group(required=True)
@@ -83,6 +84,13 @@ def _build_parser() -> argparse.ArgumentParser:
         type=Path,
         help="CSV with columns t, w1..wR (rad/s), zero-order hold",
     )
+    source.add_argument(
+        "--controller",
+        choices=CONTROLLERS,
+        help="closed loop with jaxquad.control: pd (altitude and attitude), cascaded "
+        "(position PID), se3 (geometric tracking), lqr (hover)",
+    )
+    _add_closed_loop_options(sim)
     sim.add_argument(
         "--duration",
         metavar="S",
@@ -132,6 +140,10 @@ def _build_parser() -> argparse.ArgumentParser:
     from jaxquad.cli_track import add_track_parser
 
     add_track_parser(sub)
+
+    from jaxquad.sysid import add_identify_parser
+
+    add_identify_parser(sub)
     return parser
 
 
@@ -150,6 +162,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.plot is not None and args.plot.suffix.lower() != ".png":
         raise UserError(f"--plot {args.plot}: plot file must end in .png")
     steps = _steps(args.duration, args.dt)
+    if args.controller is None:
+        for name in _CLOSED_LOOP_OPTIONS:
+            if getattr(args, name) is not None:
+                raise UserError(f"--{name}: only with --controller")
 
     import jax
 
@@ -173,14 +189,19 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     # float32 unless --x64, also where the calling process has enabled x64 itself.
     params = _load_vehicle(args, dtype=jnp.float64 if args.x64 else jnp.float32)
     num_rotors = params.num_rotors
+    reference, start = None, {}
     if args.controls is not None:
         t_rows, w_rows = read_controls(args.controls, num_rotors)
         commands = jnp.asarray(controls_to_steps(t_rows, w_rows, steps, args.dt))
         first = commands[0]
-    else:
+    elif args.scenario is not None:
         commands = scenario(args.scenario, params)
         first = commands.at(0.0)
+    else:
+        commands, reference, start = _closed_loop(args, params)
+        first = hover_state(params).rotor_speed
     init = read_init(args.init, num_rotors) if args.init is not None else {}
+    init = {**start, **init}
     dtype = params.mass.dtype
     base = hover_state(params)
     state0 = base.replace(
@@ -217,7 +238,110 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return EXIT_DIVERGED
+    if reference is not None:
+        ref = np.asarray(jax.jit(jax.vmap(lambda tt: reference(tt).pos))(jnp.asarray(t, dtype)))
+        error = np.linalg.norm(np.asarray(states.pos) - ref, axis=-1)
+        print(
+            f"jaxquad simulate: --controller {args.controller}: position error against the "
+            f"reference: max {error.max():.4g} m, final {error[-1]:.4g} m"
+        )
     return 0
+
+
+# --------------------------------------------------------------------------- closed loop
+
+CONTROLLERS = ("pd", "cascaded", "se3", "lqr")
+_CLOSED_LOOP_OPTIONS = ("trajectory", "radius", "height", "center", "start", "end", "rate")
+
+
+def _add_closed_loop_options(sim: argparse.ArgumentParser) -> None:
+    """`simulate` options of the closed loop; the trajectory options are those of `track`."""
+    from jaxquad.cli_track import _number, _vector
+
+    group = sim.add_argument_group(
+        "closed loop (with --controller)",
+        "The reference runs over --duration, as in `jaxquad track`: circle (one lap of "
+        "--radius at --height around --center, from (cx + R, cy, H)), lemniscate, line "
+        "(--start to --end), waypoints FILE.csv (columns t, x, y, z), or hover (default: "
+        "rest at (cx, cy, --height), default the origin). The vehicle starts at rest at the "
+        "reference's start unless --init says otherwise. pd and lqr hold a hover only.",
+    )
+    group.add_argument(
+        "--trajectory",
+        metavar=("KIND", "FILE"),
+        nargs="+",
+        help="hover (default), circle, line, lemniscate, or waypoints FILE.csv",
+    )
+    group.add_argument(
+        "--radius",
+        metavar="M",
+        type=_number("positive"),
+        help="circle radius; lemniscate half-width (m)",
+    )
+    group.add_argument("--height", metavar="M", type=_number("any"), help="altitude z (m)")
+    group.add_argument(
+        "--center", metavar="X,Y", type=_vector(2), help="horizontal centre (m, default 0,0)"
+    )
+    group.add_argument("--start", metavar="X,Y,Z", type=_vector(3), help="line start (m)")
+    group.add_argument("--end", metavar="X,Y,Z", type=_vector(3), help="line end (m)")
+    group.add_argument(
+        "--rate",
+        metavar="HZ",
+        type=_positive_float("--rate"),
+        help="discrete controller rate, sample and hold (default: at every integrator "
+        "stage); 1/rate must be a whole number of --dt",
+    )
+
+
+def _closed_loop(args: argparse.Namespace, params):
+    """(policy, reference, start) of `simulate --controller`: start holds the default initial
+    pos and vel (the reference's at t = 0)."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxquad import trajectory as traj
+    from jaxquad.control import make_controller, sample_and_hold
+
+    dtype = params.mass.dtype
+    kind = args.trajectory[0] if args.trajectory else "hover"
+    if kind == "hover":
+        if len(args.trajectory or ()) > 1:
+            raise UserError(f"--trajectory hover: takes no file (got {args.trajectory[1]!r})")
+        for key in ("radius", "start", "end"):
+            if getattr(args, key) is not None:
+                raise UserError(f"--{key}: not used by --trajectory hover")
+        cx, cy = args.center or (0.0, 0.0)
+        reference = traj.hover((cx, cy, args.height or 0.0), args.duration, dtype=dtype)
+    else:
+        from jaxquad.cli_track import _build_trajectory, _check_kind
+
+        kind = _check_kind(args)
+        if args.controller in ("pd", "lqr"):
+            raise UserError(
+                f"--controller {args.controller}: holds a hover only (use --trajectory hover, "
+                f"or --controller cascaded or se3 to track a {kind})"
+            )
+        try:
+            reference, _ = _build_trajectory(args, kind)
+        except UserError:
+            raise
+        except ValueError as exc:
+            raise UserError(f"--trajectory {kind}: {exc}") from None
+    try:
+        policy = make_controller(args.controller, params, reference)
+    except ValueError as exc:
+        raise UserError(f"--controller {args.controller}: {exc}") from None
+    if args.rate is not None:
+        ratio = 1.0 / (args.rate * args.dt)
+        if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-6 * ratio:
+            raise UserError(
+                f"--rate {args.rate:g}: the period 1/rate must be a whole number of "
+                f"--dt {args.dt:g} steps"
+            )
+        policy = sample_and_hold(policy, args.rate, dtype)
+    ref0 = reference(jnp.zeros((), dtype))
+    start = {"pos": np.asarray(ref0.pos), "vel": np.asarray(ref0.vel)}
+    return policy, reference, start
 
 
 def _cmd_presets(args: argparse.Namespace) -> int:

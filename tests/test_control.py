@@ -1,0 +1,453 @@
+"""Controllers, control allocation, linearisation and LQR: closed-loop physics, not plumbing.
+
+Compilation dominates the run time of these tests, so each test compiles few rollouts:
+flights from several initial states, of a batch of vehicles or with other gains (changed by
+`replace`) reuse one compilation.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.linalg import solve_continuous_are
+from scipy.spatial.transform import Rotation
+
+import jaxquad as jq
+from jaxquad.cli import main
+from jaxquad.integrate import _rollout
+
+RECOVERY_PRESETS = ["seed004", "hexacopter", "crazyflie"]
+CONTROLLERS = ["pd", "cascaded", "se3", "lqr"]
+
+
+def _stack(tree, n):
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), tree)
+
+
+# --------------------------------------------------------------------------- allocation
+
+
+@pytest.mark.parametrize("name", ["seed004", "crazyflie", "hexacopter", "octocopter"])
+def test_allocation_reproduces_the_wrench_exactly(name):
+    """Unsaturated, the rotor speeds produce exactly the requested thrust and torque."""
+    p = jq.preset(name)
+    mixer = jq.make_mixer(p)
+    u_hover = float(jq.hover_speed(p)) ** 2
+    rng = np.random.default_rng(0)
+    # Wrenches that rotor speeds within +-10 % of w_hover^2 produce.
+    u = u_hover * (1.0 + 0.1 * rng.uniform(-1.0, 1.0, (10, p.num_rotors)))
+    wrench = u @ np.asarray(jq.allocation_matrix(p)).T  # (10, 4)
+    w = np.asarray(jax.jit(jax.vmap(mixer))(wrench[:, 0], wrench[:, 1:]))
+    # The wrench of those speeds, from the rotor geometry (not from the allocation matrix).
+    thrust = float(p.k_thrust) * w**2  # (10, R)
+    r, s = np.asarray(p.rotor_positions), np.asarray(p.rotor_directions)
+    torque = np.cross(r, np.stack([0 * thrust, 0 * thrust, thrust], axis=-1)).sum(axis=1)
+    torque[:, 2] += float(p.k_torque) * (s * w**2).sum(axis=1)
+    np.testing.assert_allclose(thrust.sum(axis=1), wrench[:, 0], rtol=1e-12)
+    scale = np.abs(wrench[:, 1:]).max()
+    np.testing.assert_allclose(torque, wrench[:, 1:], rtol=1e-10, atol=1e-10 * scale)
+
+
+def test_allocation_gives_up_yaw_first_then_roll_and_pitch():
+    p = jq.preset("seed004").replace(rotor_speed_max=800.0)
+    a = np.asarray(jq.allocation_matrix(p))
+    mixer = jq.make_mixer(p)
+    u_max = 800.0**2
+    weight = float(p.mass * p.gravity)
+
+    def produced(w):
+        return a @ np.asarray(w) ** 2
+
+    # 1. High thrust, a modest roll torque and far too much yaw torque: thrust and roll are
+    #    exact, yaw is scaled down (same sign) until a rotor sits at its bound.
+    request = np.array([1.3 * weight, 0.05, -0.02, 0.5])
+    w = mixer(jnp.asarray(request[0]), jnp.asarray(request[1:]))
+    got = produced(w)
+    np.testing.assert_allclose(got[:3], request[:3], rtol=1e-10, atol=1e-12)
+    assert 0.0 < got[3] < 0.5 * request[3]
+    assert np.isclose(np.max(np.asarray(w) ** 2), u_max, rtol=1e-10) or np.isclose(
+        np.min(np.asarray(w) ** 2), 0.0, atol=1e-6
+    )
+    # Plain clipping of pinv(A) @ wrench would have lost thrust and roll instead.
+    naive = np.clip(np.linalg.pinv(a) @ request, 0.0, u_max)
+    assert abs((a @ naive)[0] - request[0]) > 0.01 * request[0]
+
+    # 2. A roll/pitch request that does not fit: thrust exact, (L, M) scaled along itself,
+    #    yaw gets the little room that is left.
+    request = np.array([1.3 * weight, 0.6, 0.45, 0.3])
+    got = produced(mixer(jnp.asarray(request[0]), jnp.asarray(request[1:])))
+    np.testing.assert_allclose(got[0], request[0], rtol=1e-10)
+    scale = got[1] / request[1]
+    assert 0.0 < scale < 1.0
+    np.testing.assert_allclose(got[2], scale * request[2], rtol=1e-9)
+    assert 0.0 <= got[3] < 0.2 * request[3]
+
+    # 3. More thrust than the rotors have: every rotor at its maximum.
+    w = mixer(jnp.asarray(10.0 * weight), jnp.zeros(3))
+    np.testing.assert_allclose(w, 800.0, rtol=1e-12)
+    # `allocate` is the same allocation, from the vehicle's parameters.
+    np.testing.assert_allclose(jq.allocate(p, 10.0 * weight, jnp.zeros(3)), w, rtol=1e-12)
+
+
+def test_allocation_respects_the_lower_speed_bound_of_a_hexacopter():
+    p = jq.preset("hexacopter")  # 50 .. 1100 rad/s
+    mixer = jq.make_mixer(p)
+    w = mixer(jnp.asarray(0.3 * float(p.mass * p.gravity)), jnp.array([0.0, 0.0, 5.0]))
+    assert float(jnp.min(w)) >= 50.0 - 1e-9 and float(jnp.max(w)) <= 1100.0 + 1e-9
+    np.testing.assert_allclose(jnp.sum(p.k_thrust * w**2), 0.3 * float(p.mass * p.gravity))
+
+
+# --------------------------------------------------------------------------- recovery
+
+
+def _quat(roll_pitch_yaw_deg):
+    """(N, 4) scalar-last quaternions of ZYX (roll, pitch, yaw) angles in degrees."""
+    angles = np.atleast_2d(roll_pitch_yaw_deg)[:, ::-1]
+    return jnp.asarray(Rotation.from_euler("ZYX", angles, degrees=True).as_quat())
+
+
+def _tilt_and_yaw(quat):
+    """Tilt of the body z axis from the vertical and ZYX yaw, degrees, of (N, 4) quaternions."""
+    rot = Rotation.from_quat(np.asarray(quat))
+    tilt = np.degrees(np.arccos(np.clip(rot.as_matrix()[:, 2, 2], -1.0, 1.0)))
+    return tilt, rot.as_euler("ZYX", degrees=True)[:, 0]
+
+
+def _disturbed(p):
+    """Two disturbed hovers: 20 deg roll with rates, and -20 deg pitch, 30 deg yaw, rates."""
+    omega = jnp.array([[1.0, -1.0, 0.5], [-1.0, 1.0, -0.5]])
+    quat = _quat([[20.0, 0.0, 0.0], [0.0, -20.0, 30.0]])
+    return _stack(jq.hover_state(p), 2).replace(quat=quat, omega=omega)
+
+
+def _final_states(p, states0, policy):
+    """Final states (numpy) after 3 s from each of a stack of initial states: Euler steps of
+    1 ms, one vehicle at a time (one compilation per policy type and vehicle)."""
+    finals = []
+    for i in range(states0.pos.shape[0]):
+        s0 = jax.tree.map(lambda x, i=i: x[i], states0)
+        states = jq.rollout(p, s0, policy, 1e-3, steps=3000, save="all", method="euler")
+        finals.append(jax.tree.map(lambda x: x[-1], states))
+    return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *finals)
+
+
+@pytest.mark.parametrize("name", RECOVERY_PRESETS)
+def test_every_controller_recovers_a_disturbed_attitude_to_hover(name):
+    """From 20 deg of roll (or pitch and yaw) with rates of 1 rad/s, each controller is back
+    level, at rest and (but pd, which holds altitude only) at the origin within 3 s.
+
+    These closed loops are integrated with Euler at dt = 1 ms: the property under test is the
+    controller's, and one stage per step compiles about 2.5 times faster than RK4's four (the
+    tracking test below uses RK4)."""
+    p = jq.preset(name)
+    s0 = _disturbed(p)
+    for controller in CONTROLLERS:
+        policy = jq.make_controller(controller, p)
+        final = _final_states(p, s0, policy)
+        where = f"{name} {controller}"
+        assert np.all(np.isfinite(final.pos)) and np.all(np.isfinite(final.quat)), where
+        tilt, yaw = _tilt_and_yaw(final.quat)
+        assert tilt.max() < 0.5, (where, tilt)
+        assert np.abs(yaw).max() < 1.0, (where, yaw)
+        assert np.abs(final.omega).max() < 0.05, (where, final.omega)
+        assert np.abs(final.pos[:, 2]).max() < 0.01, (where, final.pos)
+        assert np.abs(final.vel[:, 2]).max() < 0.03, (where, final.vel)
+        if controller != "pd":
+            assert np.abs(final.pos).max() < 0.02, (where, final.pos)
+            assert np.abs(final.vel).max() < 0.03, (where, final.vel)
+
+
+# --------------------------------------------------------------------------- tracking
+
+
+def test_se3_tracks_a_circle_with_parameters_off_by_ten_percent():
+    """SE(3) on the 2 m, 1 m high, 6 s circle (rest to rest, up to 4.6 m/s and 10.5 m/s^2):
+    the nominal vehicle tracks it to well under a millimetre, and each of 63 vehicles whose
+    mass, inertia and thrust coefficient are off by up to +-10 % (the 8 corners included),
+    flown by the controller built for the nominal one, stays stable and within 5 cm."""
+    p = jq.preset("seed004")
+    reference = jq.circle(2.0, 1.0, 6.0)
+    policy = jq.make_se3(p, reference)
+    n = 64
+    f = jax.random.uniform(jax.random.key(0), (3, n), minval=-0.1, maxval=0.1)
+    corners = np.array([[a, b, c] for a in (-0.1, 0.1) for b in (-0.1, 0.1) for c in (-0.1, 0.1)])
+    f = f.at[:, 1:9].set(corners.T).at[:, 0].set(0.0)  # vehicle 0 is the nominal one
+    vehicles = p.replace(
+        mass=p.mass * (1.0 + f[0]),
+        inertia=p.inertia[None] * (1.0 + f[1])[:, None, None],
+        k_thrust=p.k_thrust * (1.0 + f[2]),
+    )
+    s0 = jq.hover_state(p).replace(pos=reference(0.0).pos)
+    dt, every, steps = 2e-3, 10, 3500  # 7 s: the lap and 1 s of hover at its end
+    states = jq.batch_rollout(vehicles, _stack(s0, n), policy, dt, steps=steps, save=every)
+    t = np.arange(steps // every + 1) * dt * every
+    ref = np.asarray(jax.jit(jax.vmap(lambda tt: reference(tt).pos))(jnp.asarray(t)))
+    error = np.linalg.norm(np.asarray(states.pos) - ref[None], axis=-1)  # (n, T)
+    assert np.all(np.asarray(jq.is_finite(states)))
+    print(f"nominal max error {error[0].max():.3g} m; batch max {error[1:].max():.3g} m")
+    assert error[0].max() < 1e-4
+    assert error[1:].max() < 0.05
+    assert error[1:, -1].max() < 0.01  # and the integral term has settled at the end
+
+
+def test_integral_term_removes_the_steady_state_error_of_a_mass_mismatch():
+    """The vehicle is 10 % heavier than the cascaded controller, running at a discrete 500 Hz
+    (`SampleAndHold`, dt = 1 ms), believes. Without the integral term it hangs low by exactly
+    0.1 g / kx; with it, the error vanishes."""
+    nominal = jq.preset("seed004")
+    heavy = nominal.replace(mass=1.1 * nominal.mass)
+    target = jnp.array([0.0, 0.0, 1.0])
+    policy = jq.make_cascaded(nominal, jq.hover(target, 6.0), rate=500.0)
+    assert isinstance(policy, jq.SampleAndHold) and isinstance(policy.policy, jq.Cascaded)
+    s0 = jq.hover_state(nominal).replace(pos=target)
+    # The steady state does not depend on the integrator: Euler steps, which compile fast.
+    states = jq.rollout(heavy, s0, policy, 1e-3, steps=6000, method="euler")
+    compiled = _rollout._cache_size()
+    proportional = policy.replace(policy=policy.policy.replace(ki=jnp.zeros(3)))
+    without = jq.rollout(heavy, s0, proportional, 1e-3, steps=6000, method="euler")
+    assert _rollout._cache_size() == compiled  # a new gain is a new value: no recompilation
+    expected = -0.1 * float(nominal.gravity) / float(policy.policy.kx[2])
+    np.testing.assert_allclose(without.pos[-1, 2] - 1.0, expected, rtol=1e-3)
+    error = abs(float(states.pos[-1, 2]) - 1.0)
+    assert error < 1e-4 and abs(expected) > 100 * error
+    # Instant rotors: row k + 1 holds the command of step k, and it changes every 2 steps.
+    w = np.asarray(states.rotor_speed)
+    np.testing.assert_array_equal(w[1:-1:2], w[2::2])
+    assert np.any(w[2:-1:2] != w[3::2])
+
+
+def test_closed_loop_gradient_with_respect_to_a_gain_matches_finite_differences():
+    """d(loss)/d(gain scale) of a 1 s closed-loop flight by `jax.grad`, against central
+    differences computed by a vmapped sweep of the gains. (Euler steps: the reverse pass of
+    an RK4 rollout takes long to compile.)"""
+    p = jq.preset("seed004")
+    s0 = jq.hover_state(p).replace(
+        pos=jnp.array([0.3, -0.2, 0.1]), quat=_quat([10.0, -5.0, 20.0])[0]
+    )
+    policy = jq.make_pd_hover(p)
+
+    def loss(scale):
+        tuned = policy.replace(kp_z=policy.kp_z * scale, kp_att=policy.kp_att * scale)
+        states = jq.rollout(p, s0, tuned, 2e-3, steps=500, save=10, method="euler")
+        return jnp.mean(states.pos[:, 2] ** 2 + jnp.sum(states.quat[:, :3] ** 2, axis=-1))
+
+    value, grad = jax.value_and_grad(loss)(jnp.asarray(1.0))
+    # The finite differences as one gain sweep: the policy is a pytree, so vmap batches it.
+    h = 1e-5
+    swept = jax.vmap(loss)(jnp.array([1.0 + h, 1.0 - h, 1.0]))
+    np.testing.assert_allclose(swept[2], value, rtol=1e-12)
+    fd = float((swept[0] - swept[1]) / (2 * h))
+    assert abs(float(grad)) > 1e-5
+    np.testing.assert_allclose(float(grad), fd, rtol=1e-6)
+
+
+# --------------------------------------------------------------------------- linearisation
+
+
+def _rotvec_rate(theta, omega):
+    """d theta / dt = Jr^-1(theta) omega for q = q0 (x) exp(theta): the inverse right Jacobian
+    of SO(3), written out (independent of jaxquad's chart)."""
+    a = np.linalg.norm(theta)
+    k = np.array([[0, -theta[2], theta[1]], [theta[2], 0, -theta[0]], [-theta[1], theta[0], 0]])
+    if a < 1e-8:
+        c = 1.0 / 12.0
+    else:
+        c = 1.0 / a**2 - (1.0 + math.cos(a)) / (2.0 * a * math.sin(a))
+    return (np.eye(3) + 0.5 * k + c * k @ k) @ omega
+
+
+def _error_dynamics(p, trim, rotors):
+    """Error-state dynamics x' = f(x, u) in numpy, from jaxquad.dynamics and scipy's rotations."""
+    q0 = Rotation.from_quat(np.asarray(trim.quat))
+    dynamics = jax.jit(jq.dynamics)
+
+    def f(x, u):
+        quat = (q0 * Rotation.from_rotvec(x[6:9])).as_quat()
+        rotor = np.asarray(trim.rotor_speed) + (x[12:] if rotors else 0.0)
+        s = jq.State(
+            jnp.asarray(trim.pos + x[0:3]),
+            jnp.asarray(trim.vel + x[3:6]),
+            jnp.asarray(quat),
+            jnp.asarray(trim.omega + x[9:12]),
+            jnp.asarray(rotor),
+        )
+        d = dynamics(p, s, jnp.asarray(u))
+        parts = [d.pos, d.vel, _rotvec_rate(x[6:9], np.asarray(s.omega)), d.omega]
+        if rotors:
+            parts.append(d.rotor_speed)
+        return np.concatenate([np.asarray(v, np.float64) for v in parts])
+
+    return f
+
+
+@pytest.mark.parametrize("name", ["seed004", "crazyflie"])
+def test_linearize_matches_central_differences(name):
+    """seed004 (12 error states); crazyflie (motor lag and rotor drag: 16 error states)."""
+    p = jq.preset(name)
+    trim = jq.hover_state(p)
+    u0 = np.asarray(trim.rotor_speed)
+    a, b = jq.linearize(p, trim, trim.rotor_speed)
+    rotors = p.terms.motor_lag
+    n = 12 + (p.num_rotors if rotors else 0)
+    assert a.shape == (n, n) and b.shape == (n, p.num_rotors)
+    f = _error_dynamics(p, trim, rotors)
+    h = 1e-6
+    a_fd = np.stack([(f(h * e, u0) - f(-h * e, u0)) / (2 * h) for e in np.eye(n)], axis=1)
+    hu = 1e-3
+    b_fd = np.stack(
+        [
+            (f(np.zeros(n), u0 + hu * e) - f(np.zeros(n), u0 - hu * e)) / (2 * hu)
+            for e in np.eye(len(u0))
+        ],
+        axis=1,
+    )
+    np.testing.assert_allclose(a, a_fd, rtol=1e-6, atol=1e-6 * np.abs(a).max())
+    np.testing.assert_allclose(b, b_fd, rtol=1e-6, atol=1e-6 * np.abs(b).max())
+
+
+def test_linearize_about_hover_has_the_closed_form_structure():
+    p = jq.preset("seed004")
+    trim = jq.hover_state(p)
+    a, b = map(np.asarray, jq.linearize(p, trim, trim.rotor_speed))
+    g, m, k, arm = 9.81, 0.45, 2.98e-6, 0.225
+    w0 = math.sqrt(m * g / (4 * k))
+    np.testing.assert_allclose(a[0:3, 3:6], np.eye(3), atol=1e-12)  # pos' = vel
+    # A small pitch tilts the thrust forward (+x), a small roll to the right (-y).
+    np.testing.assert_allclose(a[3:6, 6:9], [[0, g, 0], [-g, 0, 0], [0, 0, 0]], atol=1e-9)
+    np.testing.assert_allclose(a[6:9, 9:12], np.eye(3), atol=1e-12)  # theta' = omega
+    np.testing.assert_allclose(b[5], np.full(4, 2 * k * w0 / m), rtol=1e-9)
+    # L = k l (w4^2 - w2^2): roll acceleration from rotors 4 and 2.
+    np.testing.assert_allclose(b[9], [0, -1, 0, 1] * np.full(4, 2 * k * arm * w0 / 4.85e-3))
+
+
+@pytest.mark.parametrize("name", ["seed004", "crazyflie"])
+def test_lqr_matches_scipy_and_stabilises_the_linearisation(name):
+    p = jq.preset(name)
+    trim = jq.hover_state(p)
+    a, b = map(np.asarray, jq.linearize(p, trim, trim.rotor_speed))
+    n, m = b.shape
+    q = np.diag(np.linspace(1.0, 50.0, n))
+    r = np.eye(m) * 1e-4
+    k = jq.lqr(a, b, q, r)
+    reference = np.linalg.solve(r, b.T @ solve_continuous_are(a, b, q, r))
+    np.testing.assert_allclose(k, reference, rtol=1e-7, atol=1e-9 * np.abs(reference).max())
+    assert np.linalg.eigvals(a - b @ k).real.max() < 0.0
+    policy = jq.make_lqr_hover(p)
+    assert np.linalg.eigvals(a - b @ np.asarray(policy.gain)).real.max() < 0.0
+
+
+def test_lqr_refuses_an_unstabilisable_system():
+    with pytest.raises(ValueError, match="stabilis"):
+        jq.lqr(np.eye(2), np.array([[1.0], [0.0]]), np.eye(2), np.eye(1))
+
+
+def test_lqr_hover_brings_perturbed_vehicles_back_in_the_full_nonlinear_model():
+    """Hover at (1, -2, 3) with heading 0.5 rad, from 0.5 m away, moving, tilted by 20 deg
+    and spinning. (Euler, dt = 1 ms, 3 s: the rollout of the recovery test above.)"""
+    p = jq.preset("seed004")
+    target = jnp.array([1.0, -2.0, 3.0])
+    policy = jq.make_lqr_hover(p, target, yaw=0.5)
+    s0 = _stack(jq.hover_state(p), 2).replace(
+        pos=target + jnp.array([[0.5, -0.4, 0.3], [-0.3, 0.0, -0.5]]),
+        vel=jnp.array([[0.5, 0.0, -0.5], [0.0, 1.0, 0.0]]),
+        quat=_quat([[20.0, -10.0, 0.0], [0.0, 15.0, 60.0]]),
+        omega=jnp.array([[1.0, -1.0, 0.5], [0.0, 0.5, -1.0]]),
+    )
+    final = _final_states(p, s0, policy)
+    np.testing.assert_allclose(final.pos, jnp.broadcast_to(target, (2, 3)), atol=1e-3)
+    np.testing.assert_allclose(final.vel, 0.0, atol=1e-3)
+    tilt, yaw = _tilt_and_yaw(final.quat)
+    np.testing.assert_allclose(tilt, 0.0, atol=0.05)
+    np.testing.assert_allclose(yaw, np.degrees(0.5), atol=0.05)
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def run(argv):
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main([str(a) for a in argv])
+    return rc, out.getvalue(), err.getvalue()
+
+
+def test_cli_simulate_se3_tracks_the_circle(tmp_path):
+    out = tmp_path / "circle.csv"
+    rc, stdout, err = run(
+        ["simulate", "--controller", "se3", "--trajectory", "circle", "--radius", "2"]
+        + ["--height", "1", "--duration", "6", "--dt", "0.002", "--integrator", "euler"]
+        + ["--out", out]
+    )
+    assert (rc, err) == (0, ""), err
+    assert "position error" in stdout
+    header = out.read_text().splitlines()[0].split(",")
+    table = np.loadtxt(out, delimiter=",", skiprows=1)
+    assert table.shape == (3001, len(header))
+    t, pos = table[:, 0], table[:, 1:4]
+    np.testing.assert_allclose(pos[0], [2.0, 0.0, 1.0], atol=1e-6)
+    reference = jq.circle(2.0, 1.0, 6.0)
+    ref = np.asarray(jax.jit(jax.vmap(lambda tt: reference(tt).pos))(jnp.asarray(t)))
+    assert np.abs(pos - ref).max() < 0.01  # float32, Euler steps
+
+
+def test_cli_simulate_lqr_recovers_a_hexacopter(tmp_path):
+    init = tmp_path / "init.json"
+    init.write_text(json.dumps({"pos": [0.2, 0.0, 1.1], "omega": [1.0, 0.0, 0.0]}))
+    out = tmp_path / "lqr.npz"
+    rc, stdout, err = run(
+        ["simulate", "--preset", "hexacopter", "--controller", "lqr", "--height", "1"]
+        + ["--duration", "3", "--dt", "0.001", "--integrator", "euler", "--init", init]
+        + ["--x64", "--out", out]
+    )
+    assert (rc, err) == (0, ""), err
+    data = np.load(out)
+    final = [float(data[c][-1]) for c in ("x", "y", "z")]
+    np.testing.assert_allclose(final, [0.0, 0.0, 1.0], atol=1e-3)
+
+
+BASE = ["simulate", "--duration", "1", "--dt", "0.01", "--out", "x.csv"]
+
+
+@pytest.mark.parametrize(
+    "argv, names",
+    [
+        (["--controller", "fly"], ["--controller", "fly"]),
+        (["--controller", "se3", "--scenario", "seed004"], ["--scenario", "--controller"]),
+        (["--trajectory", "circle", "--scenario", "seed004"], ["--trajectory"]),
+        (["--rate", "100", "--scenario", "seed004"], ["--rate"]),
+        (["--controller", "se3", "--rate", "0"], ["--rate"]),
+        (["--controller", "se3", "--rate", "300"], ["--rate", "300"]),
+        (["--controller", "se3", "--rate", "1000"], ["--rate", "1000"]),
+        (["--controller", "se3", "--trajectory", "spiral"], ["--trajectory", "spiral"]),
+        (["--controller", "se3", "--trajectory", "circle", "--height", "1"], ["--radius"]),
+        (["--controller", "se3", "--trajectory", "circle", "--radius", "-1"], ["--radius"]),
+        (["--controller", "se3", "--trajectory", "line", "--radius", "1"], ["--radius"]),
+        (["--controller", "se3", "--trajectory", "hover", "--radius", "1"], ["--radius"]),
+        (["--controller", "se3", "--trajectory", "hover", "x.csv"], ["--trajectory", "hover"]),
+        (["--controller", "se3", "--center", "1"], ["--center"]),
+        (["--controller", "se3", "--height", "high"], ["--height"]),
+        (
+            ["--controller", "pd", "--trajectory", "circle", "--radius", "1", "--height", "1"],
+            ["--controller", "pd", "hover"],
+        ),
+        (
+            ["--controller", "lqr", "--trajectory", "line", "--start", "0,0,0", "--end", "1,0,0"],
+            ["--controller", "lqr", "hover"],
+        ),
+    ],
+)
+def test_cli_refuses_bad_closed_loop_options(argv, names, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    rc, stdout, err = run([*BASE, *argv])
+    assert rc == 2
+    assert err.count("\n") == 1 and "Traceback" not in err
+    for name in names:
+        assert name in err, (name, err)
+    assert not (tmp_path / "x.csv").exists()
