@@ -243,3 +243,26 @@ __all__ += [
     "make_se3",
     "sample_and_hold",
 ]
+
+# System identification: flight logs, a generator of flights with known truth, and the fit.
+from jaxquad import flights, logs, sysid  # noqa: E402
+from jaxquad.flights import NoiseModel, SetpointFlyer, add_noise, generate_flight  # noqa: E402
+from jaxquad.logs import FlightLog, read_log, write_log  # noqa: E402
+from jaxquad.sysid import FitResult, equation_error, identify, write_fit_json  # noqa: E402
+
+__all__ += [
+    "FitResult",
+    "FlightLog",
+    "NoiseModel",
+    "SetpointFlyer",
+    "add_noise",
+    "equation_error",
+    "flights",
+    "generate_flight",
+    "identify",
+    "logs",
+    "read_log",
+    "sysid",
+    "write_fit_json",
+    "write_log",
+]
