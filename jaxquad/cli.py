@@ -141,6 +141,10 @@ def _build_parser() -> argparse.ArgumentParser:
 
     add_track_parser(sub)
 
+    from jaxquad.bench_cli import add_bench_parser
+
+    add_bench_parser(sub)
+
     from jaxquad.sysid import add_identify_parser
 
     add_identify_parser(sub)
