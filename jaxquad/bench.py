@@ -927,7 +927,9 @@ def _crazyflow_forward(opts, params, method, dtype, n, state0, cmd_np, checks, r
     )
     got = jax.tree.map(lambda x: x[:k], _crazyflow_final(sim, rpm, params.num_rotors, out))
     diff = _state_diff(got, ref)
-    checks.append({"impl": "crazyflow", "method": method, "dtype": dtype, "n": k, **diff})
+    checks.append(
+        {"impl": "crazyflow", "method": method, "dtype": dtype, "n": n, "checked": k, **diff}
+    )
     return _row(
         "crazyflow",
         method,
