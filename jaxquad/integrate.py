@@ -151,7 +151,8 @@ def _scan_rollout(
     method: str,
     save: str | int,
     steps: int,
-) -> State | EulerState:
+    memory: bool = False,
+) -> Any:
     tableau = _tableau(method)
     every = _save_every(save, steps)
     inv_inertia = inverse_inertia(params)
@@ -191,13 +192,15 @@ def _scan_rollout(
         return carry, carry[0]
 
     blocks = jax.tree.map(lambda x: x.reshape((steps // every, every) + x.shape[1:]), xs)
-    (final, _), saved = jax.lax.scan(block, carry0, blocks)
+    (final, memory_final), saved = jax.lax.scan(block, carry0, blocks)
     if save == "final":
-        return final
-    return jax.tree.map(lambda x0, xs_: jnp.concatenate([x0[None], xs_]), state0, saved)
+        out = final
+    else:
+        out = jax.tree.map(lambda x0, xs_: jnp.concatenate([x0[None], xs_]), state0, saved)
+    return (out, memory_final) if memory else out
 
 
-_rollout = jax.jit(_scan_rollout, static_argnames=("method", "save", "steps"))
+_rollout = jax.jit(_scan_rollout, static_argnames=("method", "save", "steps", "memory"))
 
 
 def rollout(
@@ -210,7 +213,8 @@ def rollout(
     save: str | int = "all",
     steps: int | None = None,
     t0: float | Array = 0.0,
-) -> State | EulerState:
+    return_memory: bool = False,
+) -> State | EulerState | tuple[State | EulerState, Any]:
     """Integrate one vehicle over a sequence of steps (jitted, `lax.scan`).
 
     Args:
@@ -224,6 +228,8 @@ def rollout(
         an integer k (every k-th state from the first, T/k + 1 states; T a multiple of k).
       steps: number of steps T; required for a policy, taken from `commands` otherwise.
       t0: time of `state0`, s.
+      return_memory: also return the policy's memory after the last step (`()` for
+        commands or a memoryless function): ``states, memory = rollout(...)``.
 
     Returns:
       The saved states. A vehicle whose state becomes non-finite keeps integrating to NaN;
@@ -240,7 +246,18 @@ def rollout(
             raise ValueError(f"steps={steps} but commands has {n} rows")
         steps, policy = n, None
     _save_every(save, steps)
-    return _rollout(params, state0, cmd, policy, dt, t0, method=method, save=save, steps=steps)
+    return _rollout(
+        params,
+        state0,
+        cmd,
+        policy,
+        dt,
+        t0,
+        method=method,
+        save=save,
+        steps=steps,
+        memory=bool(return_memory),
+    )
 
 
 def params_axes(params: Params) -> Params:
@@ -264,7 +281,8 @@ def batch_rollout(
     steps: int | None = None,
     t0: float | Array = 0.0,
     chunk: int | None = DEFAULT_CHUNK,
-) -> State | EulerState:
+    return_memory: bool = False,
+) -> State | EulerState | tuple[State | EulerState, Any]:
     """`rollout` for N vehicles at once.
 
     Leaves of `state0` carry a leading batch axis N, and so do `commands` ((N, T, R)) when
@@ -275,7 +293,13 @@ def batch_rollout(
 
     Underneath, the step runs on a component-first layout (each state component a contiguous
     row of vehicles), and batches larger than `chunk` vehicles run block after block so that
-    each block stays in cache (None: one block). Results do not depend on `chunk`.
+    each block stays in cache (None: one block). Results do not depend on `chunk` beyond
+    rounding (the compiled code differs with the block's size; to reproduce results to the
+    last bit, keep the block size).
+
+    With return_memory, returns ``(states, memory)``: the policy's memory after the last step,
+    each leaf with the batch axis first (a policy can accumulate per-vehicle statistics of
+    the whole flight in its memory; see `jaxquad.sweep`).
     """
     if isinstance(commands, Policy) or callable(commands):
         if steps is None:
@@ -289,7 +313,17 @@ def batch_rollout(
         steps, policy = n, None
     _save_every(save, steps)
     return _batch_rollout(
-        params, state0, cmd, policy, dt, t0, method=method, save=save, steps=steps, chunk=chunk
+        params,
+        state0,
+        cmd,
+        policy,
+        dt,
+        t0,
+        method=method,
+        save=save,
+        steps=steps,
+        chunk=chunk,
+        memory=bool(return_memory),
     )
 
 
@@ -330,7 +364,7 @@ def _to_batch_last(params: Params) -> Params:
     return Params(**leaves, terms=params.terms)
 
 
-def _block_rollout(params, state0, commands, policy, dt, t0, *, method, save, steps):
+def _block_rollout(params, state0, commands, policy, dt, t0, *, method, save, steps, memory):
     """One block of vehicles in the component-first layout (leading batch axis in and out)."""
     # Inside the scan every array is component-first with the vehicles on the last axis, so
     # each component is a contiguous row of vehicles and the step vectorises across them.
@@ -349,13 +383,14 @@ def _block_rollout(params, state0, commands, policy, dt, t0, *, method, save, st
         method=method,
         save=save,
         steps=steps,
+        memory=memory,
     )
     return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), out)
 
 
-@functools.partial(jax.jit, static_argnames=("method", "save", "steps", "chunk"))
-def _batch_rollout(params, state0, commands, policy, dt, t0, *, method, save, steps, chunk):
-    run = functools.partial(_block_rollout, method=method, save=save, steps=steps)
+@functools.partial(jax.jit, static_argnames=("method", "save", "steps", "chunk", "memory"))
+def _batch_rollout(params, state0, commands, policy, dt, t0, *, method, save, steps, chunk, memory):
+    run = functools.partial(_block_rollout, method=method, save=save, steps=steps, memory=memory)
     n = jax.tree.leaves(state0)[0].shape[0]
     if chunk is None or n <= chunk:
         return run(params, state0, commands, policy, dt, t0)

@@ -369,3 +369,35 @@ def test_float32_rollout_stays_float32_and_close_to_float64():
     out32 = jq.rollout(p32, jq.hover_state(p32), cmd.astype(jnp.float32), 1e-3, save="final")
     assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(out32))
     np.testing.assert_allclose(out32.pos, out64.pos, atol=1e-5)
+
+
+def test_return_memory_gives_the_policy_memory_after_the_last_step():
+    p = jq.preset("seed004")
+    wh = float(jq.hover_speed(p))
+    s0 = jq.hover_state(p).replace(vel=jnp.array([0.0, 0.0, 0.5]))
+    policy = SampleAndHold(jnp.full(4, wh), jnp.asarray(20.0), 10)
+    states, (count, held) = jq.rollout(p, s0, policy, 1e-3, steps=95, return_memory=True)
+    assert int(count) == 95
+    # The last sample was taken at the start of step 90, from the state there.
+    np.testing.assert_allclose(held, wh - 20.0 * float(states.vel[90, 2]), rtol=1e-12)
+    final, memory = jq.rollout(p, s0, jnp.full((7, 4), wh), 1e-3, save="final", return_memory=True)
+    assert memory == () and final.pos.shape == (3,)
+
+    # Batched: the memory carries the batch axis first and does not depend on the blocking.
+    n = 5
+    s0b = jax.tree.map(lambda x: jnp.stack([x] * n), s0)
+    s0b = s0b.replace(vel=s0b.vel.at[:, 2].set(jnp.linspace(-0.5, 0.5, n)))
+    finals, (counts, helds) = jq.batch_rollout(
+        p, s0b, policy, 1e-3, steps=95, save="final", return_memory=True
+    )
+    assert counts.shape == (n,) and helds.shape == (n, 4)
+    for i in range(n):
+        _, (c_i, h_i) = jq.rollout(
+            p, jax.tree.map(lambda x: x[i], s0b), policy, 1e-3, steps=95, return_memory=True
+        )
+        assert int(counts[i]) == int(c_i) == 95
+        np.testing.assert_allclose(helds[i], h_i, rtol=1e-12)
+    _, (_, blocked) = jq.batch_rollout(
+        p, s0b, policy, 1e-3, steps=95, save="final", chunk=2, return_memory=True
+    )
+    np.testing.assert_allclose(blocked, helds, rtol=0, atol=1e-12)
