@@ -148,6 +148,10 @@ def _build_parser() -> argparse.ArgumentParser:
     from jaxquad.sysid import add_identify_parser
 
     add_identify_parser(sub)
+
+    from jaxquad.cli_sweep import add_sweep_parser
+
+    add_sweep_parser(sub)
     return parser
 
 

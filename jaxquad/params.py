@@ -355,6 +355,14 @@ def load_params(path: str | Path, *, dtype: Any = None) -> Params:
 
     Raises `UserError` naming the file (and line, for syntax errors) and the key at fault.
     """
+    return params_from_dict(read_params_file(path), source=str(path), dtype=dtype)
+
+
+def read_params_file(path: str | Path) -> dict[str, Any]:
+    """The keys of a parameter file (`.toml` or `.json`) as read, before validation.
+
+    Raises `UserError` naming the file (and line, for syntax errors).
+    """
     path = Path(path)
     name = str(path)
     try:
@@ -366,17 +374,15 @@ def load_params(path: str | Path, *, dtype: Any = None) -> Params:
     suffix = path.suffix.lower()
     if suffix == ".toml":
         try:
-            values = tomllib.loads(text)
+            return tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             raise UserError(f"{name}: invalid TOML: {exc}") from None
-    elif suffix == ".json":
+    if suffix == ".json":
         try:
-            values = json.loads(text, object_pairs_hook=_no_duplicate_keys(name))
+            return json.loads(text, object_pairs_hook=_no_duplicate_keys(name))
         except json.JSONDecodeError as exc:
             raise UserError(f"{name}: line {exc.lineno}: invalid JSON: {exc.msg}") from None
-    else:
-        raise UserError(f"{name}: parameter file must end in .toml or .json")
-    return params_from_dict(values, source=name, dtype=dtype)
+    raise UserError(f"{name}: parameter file must end in .toml or .json")
 
 
 def _no_duplicate_keys(name: str) -> Any:

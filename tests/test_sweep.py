@@ -1,0 +1,430 @@
+"""Monte-Carlo sweeps: studies, draws, flight statistics, chunking, resume, devices, processes."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import jaxquad as jq
+from jaxquad import sweep
+from jaxquad.cli import main
+
+# A short study that runs in seconds: 1 s of flight at 2 ms steps.
+SMALL = """
+n = {n}
+seed = 7
+duration = 1.0
+dt = 0.002
+integrator = "rk4"
+precision = "float32"
+
+[vehicle]
+preset = "crazyflie"
+
+[controller]
+name = "se3"
+rate = 500.0
+
+[spread]
+distribution = "normal"
+mass = 0.1
+inertia = 0.1
+k_thrust = 0.05
+k_torque = 0.1
+arm = 0.05
+motor_tau = 0.2
+
+[initial]
+tilt = 30.0
+yaw = 180.0
+rate = 2.0
+velocity = 0.5
+
+[criteria]
+settle_position = 0.1
+settle_tilt = 5.0
+hold = 0.3
+diverge = 50.0
+
+[output]
+trace_rate = 25.0
+"""
+
+
+def small_study(tmp_path: Path, n: int = 600, **changes) -> Path:
+    path = tmp_path / f"study-{n}.toml"
+    path.write_text(SMALL.format(n=n))
+    if changes:
+        study = sweep.load_study(path).replace(**changes)
+        path.write_text(sweep.study_to_toml(study))
+    return path
+
+
+# --------------------------------------------------------------------------- studies
+
+
+def test_default_study_round_trips_through_toml(tmp_path):
+    study = sweep.default_study()
+    assert study.n == 10_000 and study.vehicle == {"preset": "crazyflie"}
+    path = tmp_path / "s.toml"
+    path.write_text(sweep.study_to_toml(study))
+    again = sweep.load_study(path)
+    assert again == study
+    # A vehicle from a parameter file is written out in full: the study file stands alone.
+    params = tmp_path / "quad.toml"
+    jq.write_params_toml(jq.preset("hexacopter"), params)
+    study = study.replace(vehicle={"params": str(params), "motor_tau": 0.05})
+    path.write_text(sweep.study_to_toml(study))
+    params.unlink()
+    again = sweep.load_study(path)
+    nominal = sweep.nominal_vehicle(again)
+    assert nominal.num_rotors == 6
+    np.testing.assert_allclose(float(nominal.motor_tau), 0.05)
+
+
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ("n = 0", "'n'"),
+        ("n = 1.5", "'n'"),
+        ("dt = 0.003", "'duration'"),
+        ("integrator = 'rk5'", "'integrator'"),
+        ("colour = 1", "'colour'"),
+        ("[spread]\nmass = 0.4", "'spread.mass'"),
+        ("[spread]\nwingspan = 0.1", "'spread.wingspan'"),
+        ("[initial]\ntilt = -1", "'initial.tilt'"),
+        ("[criteria]\nhold = 9", "'criteria.hold'"),
+        ("[output]\ntrace_rate = 300", "'output.trace_rate'"),
+        ("[controller]\nname = 'pid'", "'controller.name'"),
+        ("[vehicle]\npreset = 'blimp'", "'vehicle.preset'"),
+        ("[vehicle]\npreset = 'seed004'\nmass = -1", "'mass'"),
+    ],
+)
+def test_bad_study_files_name_the_file_and_key(tmp_path, text, key):
+    path = tmp_path / "bad.toml"
+    path.write_text(text + "\n")
+    with pytest.raises(jq.UserError) as err:
+        sweep.load_study(path)
+    message = str(err.value)
+    assert str(path) in message and key in message and "\n" not in message
+
+
+def test_invalid_toml_is_a_user_error(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text("n = = 3\n")
+    with pytest.raises(jq.UserError, match="invalid TOML"):
+        sweep.load_study(path)
+
+
+# --------------------------------------------------------------------------- draws
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**31),
+    start=st.integers(0, 2500),
+    length=st.integers(1, 2000),
+)
+def test_a_vehicles_draws_depend_only_on_the_seed_and_its_index(seed, start, length):
+    study = sweep.default_study().replace(n=5000, seed=seed)
+    whole = sweep.sample_vehicles(study, 0, 5000)
+    part = sweep.sample_vehicles(study, start, start + length)
+    for key, value in part.items():
+        np.testing.assert_array_equal(value, whole[key][start : start + length])
+
+
+def test_draws_have_the_study_spread_and_a_valid_start():
+    study = sweep.default_study().replace(n=40_000, seed=3)
+    s = sweep.sample_vehicles(study)
+    nominal = jq.params.PRESETS["crazyflie"][0]  # the float64 values
+    for key, spread in (("mass", 0.1), ("k_thrust", 0.05), ("motor_tau", 0.2)):
+        f = s[key] / nominal[key]
+        assert abs(f.mean() - 1.0) < 4 * spread / math.sqrt(study.n)
+        # Clipped at 3 sigma: the standard deviation is 0.9866 of the spread.
+        assert abs(f.std() / (0.98657 * spread) - 1.0) < 0.02
+        assert np.all(np.abs(f - 1.0) <= 3 * spread + 1e-9)
+    assert np.all(np.linalg.eigvalsh(s["inertia"]) > 0)
+    # Each principal moment varies on its own.
+    assert abs(np.corrcoef(s["Ixx"], s["Iyy"])[0, 1]) < 0.03
+    # The quaternion's tilt is the drawn tilt, uniform in [0, 30] deg; yaw within +-180.
+    z_b = 1.0 - 2.0 * (s["quat"][:, 0] ** 2 + s["quat"][:, 1] ** 2)
+    np.testing.assert_allclose(np.degrees(np.arccos(np.clip(z_b, -1, 1))), s["tilt0"], atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(s["quat"], axis=1), 1.0, atol=1e-12)
+    assert s["tilt0"].max() <= 30.0 and abs(s["tilt0"].mean() - 15.0) < 0.3
+    # q = q_yaw(yaw0) (x) q_tilt with a horizontal tilt axis: undoing the yaw leaves qz = 0.
+    half = np.radians(s["yaw0"]) / 2
+    undo = np.stack([0 * half, 0 * half, -np.sin(half), np.cos(half)], -1)
+    tilt_only = sweep._quat_multiply(undo, s["quat"])
+    np.testing.assert_allclose(tilt_only[:, 2], 0.0, atol=1e-6)
+    assert np.abs(s["yaw0"]).max() <= 180.0 and s["yaw0"].std() > 100.0
+    assert abs(s["omega"].std() - 2.0) < 0.05 and abs(s["vel"].std() - 0.5) < 0.02
+    uniform = sweep.sample_vehicles(study.replace(distribution="uniform", n=20_000))
+    f = uniform["mass"] / nominal["mass"]
+    assert np.all(np.abs(f - 1) <= 0.1) and abs(f.std() - 0.1 / math.sqrt(3)) < 0.002
+
+
+# --------------------------------------------------------------------------- flight statistics
+
+
+def test_flight_statistics_match_the_saved_trajectory(tmp_path):
+    """The recorder's online statistics equal those computed from every saved state of an
+    independent batch_rollout of the same vehicles with the same controller."""
+    study = sweep.load_study(small_study(tmp_path, n=64))
+    got = sweep.simulate_vehicles(study)
+    s = sweep.sample_vehicles(study)
+    nominal = sweep.nominal_vehicle(study)
+    leaves = {k: jnp.asarray(s[k], jnp.float32) for k in sweep._VEHICLE_LEAVES}
+    params = nominal.replace(**leaves)
+    state0 = jq.hover_state(params).replace(
+        vel=jnp.asarray(s["vel"], jnp.float32),
+        quat=jnp.asarray(s["quat"], jnp.float32),
+        omega=jnp.asarray(s["omega"], jnp.float32),
+    )
+    policy = sweep._controller(study, nominal).policy
+    states = jq.batch_rollout(params, state0, policy, study.dt, steps=study.steps)
+    pos = np.asarray(states.pos, np.float64)
+    q = np.asarray(states.quat, np.float64)
+    cos = 1 - 2 * (q[..., 0] ** 2 + q[..., 1] ** 2)
+    err = np.linalg.norm(pos, axis=-1)
+    t = np.arange(study.steps + 1) * study.dt
+    settled = (err <= study.settle_position) & (cos >= math.cos(math.radians(study.settle_tilt)))
+    # Settle time: the first sample from which every later one is settled.
+    last_bad = np.array(
+        [t[np.nonzero(~row)[0].max()] + study.dt if (~row).any() else 0.0 for row in settled]
+    )
+    recovered = last_bad <= study.duration - study.hold + 1e-9
+    np.testing.assert_array_equal(got["recovered"], recovered)
+    assert 0 < recovered.sum() < len(recovered)  # the study is neither trivial nor hopeless
+    np.testing.assert_allclose(got["settle_time"][recovered], last_bad[recovered], atol=1e-6)
+    assert np.all(np.isnan(got["settle_time"][~recovered]))
+    np.testing.assert_allclose(
+        got["altitude_lost"], np.maximum(0, -pos[..., 2].min(1)), rtol=1e-4, atol=1e-6
+    )
+    peak = np.degrees(np.arccos(np.clip(cos.min(1), -1, 1)))
+    np.testing.assert_allclose(got["peak_tilt"], peak, rtol=1e-4, atol=2e-3)
+    np.testing.assert_allclose(got["final_error"], err[:, -1], rtol=1e-4, atol=1e-6)
+    # The trace is the altitude every 1 / trace_rate seconds.
+    every = study.trace_every
+    np.testing.assert_allclose(got["altitude"], pos[:, ::every, 2], rtol=1e-5, atol=1e-6)
+    assert not got["diverged"].any()
+    # Saturation: steps whose command (held by the 500 Hz controller) is at a speed bound.
+    assert np.all(got["saturation_time"] >= 0) and got["saturation_time"].max() > 0
+
+
+def test_an_undisturbed_nominal_vehicle_stays_at_hover(tmp_path):
+    zero = {k: 0.0 for k in sweep.SWEPT}
+    study = sweep.load_study(small_study(tmp_path, n=3)).replace(
+        spread=zero, tilt=0.0, rate=0.0, velocity=0.0, yaw=0.0
+    )
+    got = sweep.simulate_vehicles(study)
+    assert got["recovered"].all() and not got["diverged"].any()
+    np.testing.assert_array_equal(got["settle_time"], 0.0)
+    assert np.all(got["altitude_lost"] < 1e-5) and np.all(got["peak_tilt"] < 0.05)
+    np.testing.assert_array_equal(got["saturation_time"], 0.0)
+
+
+def test_a_vehicle_that_cannot_lift_itself_is_not_recovered(tmp_path):
+    # Rotors that top out below hover speed: a level vehicle falls with every rotor at the
+    # bound, at the net acceleration g (1 - (w_max / w_hover)^2) once the rotors are at w_max.
+    study = sweep.load_study(small_study(tmp_path, n=4)).replace(
+        vehicle={"preset": "crazyflie", "rotor_speed_max": 1500.0},
+        tilt=0.0,
+        rate=0.0,
+        velocity=0.0,
+        spread={"mass": 0.1},
+    )
+    got = sweep.simulate_vehicles(study)
+    assert not got["recovered"].any() and not got["diverged"].any()
+    s = sweep.sample_vehicles(study)
+    w_hover = np.sqrt(s["mass"] * 9.81 / (4 * 2.3e-8))
+    fall = 0.5 * 9.81 * (1 - (1500 / w_hover) ** 2) * study.duration**2
+    np.testing.assert_allclose(got["altitude_lost"], fall, rtol=0.1)
+    np.testing.assert_allclose(got["saturation_time"], study.duration)
+    np.testing.assert_array_less(got["peak_tilt"], 0.01)
+
+
+def test_results_do_not_depend_on_the_split(tmp_path):
+    study = sweep.load_study(small_study(tmp_path, n=1500))
+    whole = sweep.simulate_vehicles(study)
+    parts = [sweep.simulate_vehicles(study, a, b) for a, b in ((0, 11), (11, 1100), (1100, 1500))]
+    for key, value in whole.items():
+        np.testing.assert_array_equal(np.concatenate([p[key] for p in parts]), value)
+
+
+# --------------------------------------------------------------------------- the sweep
+
+
+def test_run_sweep_writes_its_outputs_and_chunking_changes_nothing(tmp_path):
+    study = sweep.load_study(small_study(tmp_path, n=1300))
+    a = sweep.run_sweep(study, tmp_path / "a", chunk=1300, progress=False)
+    b = sweep.run_sweep(study, tmp_path / "b", chunk=250, progress=False, plots=False)
+    assert a == b
+    assert (tmp_path / "a" / "summary.json").read_bytes() == (
+        tmp_path / "b" / "summary.json"
+    ).read_bytes()
+    assert len(list((tmp_path / "b" / "chunks").glob("chunk-*.npz"))) == 6
+    for name in ("histograms.png", "altitude.png", "drivers.png"):
+        assert (tmp_path / "a" / name).stat().st_size > 10_000
+    assert not (tmp_path / "b" / "histograms.png").exists()
+    summary = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert summary["n"] == 1300 and summary["seed"] == 7
+    assert summary["study"]["vehicle"] == {"preset": "crazyflie"}
+    m = summary["metrics"]["peak_tilt"]
+    assert m["count"] == 1300 - summary["diverged"]["count"]
+    assert m["p5"] <= m["p50"] <= m["p95"] <= m["max"]
+    assert summary["drivers"]["peak_tilt"]["driver"] in sweep._REPORTED
+    with np.load(tmp_path / "a" / "vehicles.npz") as data:
+        assert data["index"].tolist() == list(range(1300))
+        assert data["altitude"].shape == (1300, 26) and data["t"][-1] == pytest.approx(1.0)
+        # The summary's percentiles are those of the per-vehicle file.
+        x = data["settle_time"][data["recovered"]]
+        assert float(f"{np.percentile(x, 50):.6g}") == summary["metrics"]["settle_time"]["p50"]
+    # A study file written by the sweep reproduces it.
+    again = sweep.load_study(tmp_path / "a" / "study.toml")
+    assert again == study
+    # An existing sweep is not overwritten; resuming with another study is refused.
+    with pytest.raises(jq.UserError, match="--resume"):
+        sweep.run_sweep(study, tmp_path / "a", progress=False)
+    with pytest.raises(jq.UserError, match="study differs"):
+        sweep.run_sweep(study.replace(seed=8), tmp_path / "a", resume=True, progress=False)
+    with pytest.raises(jq.UserError, match="--chunk 999"):
+        sweep.run_sweep(study, tmp_path / "b", chunk=999, resume=True, progress=False)
+    # Resuming a finished sweep only rewrites its summary.
+    assert sweep.run_sweep(study, tmp_path / "b", resume=True, progress=False, plots=False) == b
+
+
+def test_spearman_matches_pearson_of_ranks_with_ties():
+    x = np.array([1.0, 2.0, 2.0, 3.0, 10.0])
+    y = np.array([5.0, 6.0, 7.0, 7.0, 9.0])
+    rx = np.array([1, 2.5, 2.5, 4, 5])
+    ry = np.array([1, 2, 3.5, 3.5, 5])
+    assert sweep.spearman(x, y) == pytest.approx(np.corrcoef(rx, ry)[0, 1], rel=1e-12)
+    assert math.isnan(sweep.spearman(x, np.ones(5)))
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def _cli(*args, env_extra=None, **kw):
+    env = dict(os.environ, **(env_extra or {}))
+    return subprocess.run(
+        [sys.executable, "-m", "jaxquad.cli", "sweep", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        **kw,
+    )
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--n", "0"], "--n"),
+        (["--duration", "0.2"], "--duration"),
+        (["--preset", "blimp"], "--preset blimp"),
+        (["--params", "missing.toml"], "--params"),
+        (["--config", "missing.toml"], "missing.toml"),
+        (["--chunk", "x"], "--chunk"),
+        (["--coordinator", "localhost:1"], "--num-processes"),
+    ],
+)
+def test_cli_errors_are_one_line(tmp_path, capsys, args, needle):
+    status = main(["sweep", "--out", str(tmp_path / "out"), *args])
+    err = capsys.readouterr().err
+    assert status == 2 and needle in err and err.count("\n") == 1
+    assert "Traceback" not in err
+
+
+def _reference(tmp_path: Path, config: Path, chunk: int) -> Path:
+    """An uninterrupted sweep in this process (its program is shared with the other tests)."""
+    out = tmp_path / "reference"
+    sweep.run_sweep(sweep.load_study(config), out, chunk=chunk, progress=False, plots=False)
+    return out
+
+
+def test_cli_resume_after_a_kill_gives_the_uninterrupted_summary(tmp_path):
+    config = small_study(tmp_path, n=6144)
+    reference = _reference(tmp_path, config, chunk=3000)
+    out = tmp_path / "killed"
+    args = ["--config", str(config), "--out", str(out), "--chunk", "1024", "--no-plots"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "jaxquad.cli", "sweep", *args, "--quiet"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.time() + 240
+    while not (out / "chunks" / "chunk-000001.npz").exists():
+        assert proc.poll() is None and time.time() < deadline
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = sorted(p.name for p in (out / "chunks").glob("chunk-*.npz"))
+    assert 2 <= len(done) < 6 and not (out / "summary.json").exists()
+    resumed = _cli("--out", str(out), "--resume", "--no-plots", timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "recovered" in resumed.stdout  # the summary table
+    assert (out / "summary.json").read_bytes() == (reference / "summary.json").read_bytes()
+    with np.load(out / "vehicles.npz") as a, np.load(reference / "vehicles.npz") as b:
+        for key in a.files:
+            np.testing.assert_array_equal(a[key], b[key])
+
+
+def test_two_devices_and_two_processes_give_the_same_summary(tmp_path):
+    config = small_study(tmp_path, n=2500)
+    expected = (_reference(tmp_path, config, chunk=2500) / "summary.json").read_bytes()
+    common = ["--config", str(config), "--quiet", "--no-plots", "--chunk", "700"]
+    two = _cli(
+        *common,
+        "--out",
+        str(tmp_path / "two"),
+        timeout=300,
+        env_extra={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"},
+    )
+    assert two.returncode == 0, two.stderr
+    run = json.loads((tmp_path / "two" / "run.json").read_text())
+    assert len(run["devices"]) == 2
+    assert (tmp_path / "two" / "summary.json").read_bytes() == expected
+
+    # Two processes on this machine, coordinated by jax.distributed, share the chunks.
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    dist = ["--coordinator", f"localhost:{port}", "--num-processes", "2"]
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "jaxquad.cli",
+                "sweep",
+                *common,
+                "--out",
+                str(tmp_path / "multi"),
+                *dist,
+                "--process-id",
+                str(i),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    assert (tmp_path / "multi" / "summary.json").read_bytes() == expected
+    # Process 0 ran chunks 0 and 2 of the four (700 + 700 vehicles), process 1 the others.
+    assert json.loads((tmp_path / "multi" / "run.json").read_text())["vehicles_simulated"] == 1400
