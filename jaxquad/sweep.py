@@ -147,7 +147,7 @@ class Study:
         }
     )
     tilt: float = 30.0
-    yaw: float = 180.0
+    yaw: float = 30.0
     rate: float = 2.0
     velocity: float = 0.5
     settle_position: float = 0.1
@@ -519,8 +519,9 @@ def sample_vehicles(study: Study, start: int = 0, stop: int | None = None) -> di
     ``k_thrust``, ``k_torque``, ``rotor_positions`` (k, R, 3) m, ``motor_tau`` (k,) s; the
     reported parameters ``Ixx``, ``Iyy``, ``Izz`` and ``arm`` (mean horizontal rotor
     distance, m); the initial state ``vel`` (k, 3) m/s, ``quat`` (k, 4) (x, y, z, w),
-    ``omega`` (k, 3) rad/s (position: the hover point, the origin); and ``tilt0``, ``yaw0``
-    deg, ``rate0`` rad/s (norm), ``speed0`` m/s (norm).
+    ``omega`` (k, 3) rad/s (position: the hover point, the origin); and ``tilt0``, ``yaw0``,
+    ``heading_error0`` (|yaw0|, the controller holds heading 0) deg, ``rate0`` rad/s (norm),
+    ``speed0`` m/s (norm).
     """
     stop = study.n if stop is None else stop
     if not 0 <= start < stop <= study.n:
@@ -562,6 +563,7 @@ def sample_vehicles(study: Study, start: int = 0, stop: int | None = None) -> di
     out["vel"] = study.velocity * d["g"][:, 3:]
     out["tilt0"] = np.degrees(tilt)
     out["yaw0"] = np.degrees(yaw)
+    out["heading_error0"] = np.abs(out["yaw0"])
     out["rate0"] = np.linalg.norm(out["omega"], axis=-1)
     out["speed0"] = np.linalg.norm(out["vel"], axis=-1)
     return out
@@ -837,6 +839,7 @@ _REPORTED = (
     "motor_tau",
     "tilt0",
     "yaw0",
+    "heading_error0",
     "rate0",
     "speed0",
 )

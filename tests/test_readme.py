@@ -15,7 +15,7 @@ def _quickstart_commands():
 def test_quickstart_has_exactly_two_commands_and_ci_runs_the_second():
     commands = _quickstart_commands()
     assert len(commands) == 2
-    assert "jaxquad simulate" in commands[0] and "--plot" in commands[0]
+    assert "jaxquad sweep" in commands[0] and "--out" in commands[0]
     ci = (ROOT / ".ci" / "run").read_text().strip().splitlines()
     assert ci[-1] == commands[1]
     assert "pytest" in commands[1]

@@ -169,7 +169,8 @@ def test_draws_have_the_study_spread_and_a_valid_start():
     undo = np.stack([0 * half, 0 * half, -np.sin(half), np.cos(half)], -1)
     tilt_only = sweep._quat_multiply(undo, s["quat"])
     np.testing.assert_allclose(tilt_only[:, 2], 0.0, atol=1e-6)
-    assert np.abs(s["yaw0"]).max() <= 180.0 and s["yaw0"].std() > 100.0
+    assert np.abs(s["yaw0"]).max() <= 30.0 and abs(s["yaw0"].std() - 30 / math.sqrt(3)) < 0.3
+    np.testing.assert_array_equal(s["heading_error0"], np.abs(s["yaw0"]))
     assert abs(s["omega"].std() - 2.0) < 0.05 and abs(s["vel"].std() - 0.5) < 0.02
     uniform = sweep.sample_vehicles(study.replace(distribution="uniform", n=20_000))
     f = uniform["mass"] / nominal["mass"]
