@@ -27,6 +27,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 import sys
 import time
 import tomllib
@@ -93,6 +94,7 @@ _RNG_BLOCK = 1024  # vehicles per random-number stream
 _MAX_BLOCK = 1024  # vehicles per device per compiled call
 _MAX_TRACE = 2000  # altitude samples per vehicle
 _PERCENTILES = (1, 5, 25, 50, 75, 95, 99)
+_FAN = (1, 5, 25, 50, 75, 95, 99)  # percentile bands of the altitude fan chart
 
 
 # --------------------------------------------------------------------------- the study
@@ -1038,22 +1040,30 @@ def plot_sweep(
 
     if "altitude" in results:
         t = trace_times(study)
-        z = np.asarray(results["altitude"], float)[~results["diverged"]]
+        z = results["altitude"]  # (n, S), possibly memory-mapped
+        keep = np.flatnonzero(~results["diverged"])
         fig, ax = plt.subplots(figsize=(9, 5), layout="constrained")
-        if len(z):
-            q = np.percentile(z, [1, 5, 25, 50, 75, 95, 99], axis=0)
+        if len(keep):
+            q = np.concatenate(
+                [
+                    np.percentile(np.asarray(z[keep, a : a + 16], float), _FAN, axis=0)
+                    for a in range(0, z.shape[1], 16)
+                ],
+                axis=1,
+            )
             ax.fill_between(t, q[0], q[6], color="tab:blue", alpha=0.15, label="1-99 %")
             ax.fill_between(t, q[1], q[5], color="tab:blue", alpha=0.25, label="5-95 %")
             ax.fill_between(t, q[2], q[4], color="tab:blue", alpha=0.45, label="25-75 %")
             ax.plot(t, q[3], color="tab:blue", label="median")
-            worst = np.argsort(np.min(z, axis=1))[:5]
+            lost = np.nan_to_num(results["altitude_lost"][keep], nan=-np.inf)
+            worst = keep[np.argsort(-lost, kind="stable")[:5]]
             for i, k in enumerate(worst):
                 ax.plot(t, z[k], color="tab:red", lw=0.8, label="lowest 5" if i == 0 else None)
         ax.axhline(0.0, color="k", lw=0.5)
         ax.set_xlabel("t [s]")
         ax.set_ylabel("altitude above the hover point [m]")
         ax.legend(loc="lower right")
-        ax.set_title(f"altitude of the vehicles that did not diverge ({len(z)})")
+        ax.set_title(f"altitude of the vehicles that did not diverge ({len(keep)})")
         written.append(out / "altitude.png")
         fig.savefig(written[-1], dpi=110)
         plt.close(fig)
@@ -1184,9 +1194,10 @@ def run_sweep(
     Writes ``study.toml`` (reproduces the study), ``sweep.json`` (the chunking), one file
     per finished chunk under ``chunks/`` (atomically: a killed sweep loses at most the chunk
     in flight), and at the end ``vehicles.npz`` (every per-vehicle result, see
-    `simulate_vehicles`; also ``vehicles.parquet`` when pyarrow is installed),
-    ``summary.json`` (`summarize`), ``run.json`` (timings, devices) and, with `plots`, the
-    PNGs of `plot_sweep`.
+    `simulate_vehicles` but the traces; also ``vehicles.parquet`` when pyarrow is installed),
+    ``summary.json`` (`summarize`), ``altitude.npy`` ((n, S) float32 altitude traces at
+    the times ``t`` of vehicles.npz, written chunk by chunk so memory stays bounded),
+    ``run.json`` (timings, devices) and, with `plots`, the PNGs of `plot_sweep`.
 
     Args:
       chunk: vehicles per chunk file (default `DEFAULT_CHUNK`; when resuming, the sweep's
@@ -1277,8 +1288,16 @@ def run_sweep(
     if pid != 0:
         return None
 
-    # Process 0 merges, waiting for the chunks of the other processes.
-    parts = []
+    # Process 0 merges, waiting for the chunks of the other processes. The altitude traces
+    # go chunk by chunk into a memory-mapped altitude.npy, so memory stays bounded.
+    traces = None
+    if study.trace_every:
+        samples = len(trace_times(study))
+        tmp_trace = out / ".altitude.npy.partial"
+        traces = np.lib.format.open_memmap(
+            tmp_trace, mode="w+", dtype=np.float32, shape=(study.n, samples)
+        )
+    scalars: dict[str, list[np.ndarray]] = {}
     for k, start, stop in chunks:
         part = _read_chunk(_chunk_path(out, k), fingerprint, start, stop)
         while part is None and count > 1:
@@ -1286,13 +1305,21 @@ def run_sweep(
             part = _read_chunk(_chunk_path(out, k), fingerprint, start, stop)
         if part is None:
             raise UserError(f"{_chunk_path(out, k)}: missing; run again with --resume")
-        parts.append(part)
-    results = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
-    if "altitude" in results:
+        if traces is not None:
+            traces[start:stop] = part.pop("altitude")
+        for key, value in part.items():
+            scalars.setdefault(key, []).append(value)
+    results = {key: np.concatenate(value) for key, value in scalars.items()}
+    if traces is not None:
+        traces.flush()
+        del traces
+        os.replace(tmp_trace, out / "altitude.npy")
         results["t"] = trace_times(study)
     _write_npz(out / "vehicles.npz", results)
     _write_parquet(out / "vehicles.parquet", results)
     summary = summarize(study, {k: v for k, v in results.items() if k != "t"})
+    if study.trace_every:
+        results["altitude"] = np.load(out / "altitude.npy", mmap_mode="r")
     _write_text(out / "summary.json", json.dumps(summary, indent=1) + "\n")
     run = {
         "devices": [str(d) for d in engine.devices],

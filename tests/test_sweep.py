@@ -289,7 +289,11 @@ def test_run_sweep_writes_its_outputs_and_chunking_changes_nothing(tmp_path):
     assert summary["drivers"]["peak_tilt"]["driver"] in sweep._REPORTED
     with np.load(tmp_path / "a" / "vehicles.npz") as data:
         assert data["index"].tolist() == list(range(1300))
-        assert data["altitude"].shape == (1300, 26) and data["t"][-1] == pytest.approx(1.0)
+        assert data["t"].shape == (26,) and data["t"][-1] == pytest.approx(1.0)
+        altitude = np.load(tmp_path / "a" / "altitude.npy")
+        assert altitude.shape == (1300, 26) and altitude.dtype == np.float32
+        np.testing.assert_array_equal(altitude, np.load(tmp_path / "b" / "altitude.npy"))
+        np.testing.assert_allclose(-altitude.min(1), data["altitude_lost"], atol=0.2)
         # The summary's percentiles are those of the per-vehicle file.
         x = data["settle_time"][data["recovered"]]
         assert float(f"{np.percentile(x, 50):.6g}") == summary["metrics"]["settle_time"]["p50"]
@@ -381,6 +385,9 @@ def test_cli_resume_after_a_kill_gives_the_uninterrupted_summary(tmp_path):
     with np.load(out / "vehicles.npz") as a, np.load(reference / "vehicles.npz") as b:
         for key in a.files:
             np.testing.assert_array_equal(a[key], b[key])
+    np.testing.assert_array_equal(
+        np.load(out / "altitude.npy"), np.load(reference / "altitude.npy")
+    )
 
 
 def test_two_devices_and_two_processes_give_the_same_summary(tmp_path):
