@@ -52,6 +52,7 @@ from jaxquad.policy import Policy
 from jaxquad.rotors import allocation_matrix, hover_speed
 from jaxquad.state import (
     State,
+    cross,
     euler_rate_matrix,
     matrix_to_quat,
     quat_conjugate,
@@ -59,6 +60,7 @@ from jaxquad.state import (
     quat_to_euler,
     quat_to_matrix,
 )
+from jaxquad.state import matvec as _matvec3
 from jaxquad.trajectory import FlatOutput, Hover
 
 __all__ = [
@@ -111,9 +113,32 @@ def _astype(tree: Any, dtype: Any) -> Any:
     return jax.tree.map(cast, tree)
 
 
+def _dot3(a: Array, b: Array) -> Array:
+    """a . b of two (3,) vectors, written out (under `vmap` element-wise, no `dot`)."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _matvec(m: Array, v: Array) -> Array:
+    """m @ v for a matrix m (r, c) and a vector v (c,), column by column.
+
+    The controllers run per vehicle under `vmap`; written out, a product with a small matrix
+    becomes element-wise arithmetic that XLA fuses with its neighbours, where `@` would
+    become a batched matrix kernel of (r, c) blocks.
+    """
+    out = m[:, 0] * v[0]
+    for j in range(1, m.shape[1]):
+        out = out + m[:, j] * v[j]
+    return out
+
+
+def _tmatmul(a: Array, b: Array) -> Array:
+    """a.T @ b for two (3, 3) matrices, entry by entry (see `_matvec`)."""
+    return jnp.stack([jnp.stack([_dot3(a[:, i], b[:, k]) for k in range(3)]) for i in range(3)])
+
+
 def _safe_norm(v: Array, eps: float = 1e-12) -> Array:
     """|v| with a finite gradient at v = 0."""
-    n2 = jnp.sum(v * v, axis=-1)
+    n2 = _dot3(v, v) if v.shape == (3,) else jnp.sum(v * v, axis=-1)
     ok = n2 > eps * eps
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, n2, 1.0)), eps)
 
@@ -178,7 +203,7 @@ class Mixer(_Replace):
 
     def wrench(self, w: Array) -> Array:
         """(4,) thrust and body torque (T, L, M, N) that rotor speeds (R,) produce (nominal)."""
-        return self.matrix @ (w * w)
+        return _matvec(self.matrix, w * w)
 
     def __call__(self, thrust: Array, torque: Array, rotor_speed: Array | None = None) -> Array:
         """(R,) rotor speed commands, rad/s, for a collective thrust () N and body torque (3,)
@@ -193,7 +218,7 @@ class Mixer(_Replace):
         t_clip = jnp.clip(thrust, jnp.max(lo_t), jnp.min(hi_t))
         u = col_t * t_clip
         # 2. Roll and pitch, scaled to fit; 3. yaw, scaled to fit what is left.
-        u = u + _fit(u, p[:, 1:3] @ torque[:2], lo, hi)
+        u = u + _fit(u, p[:, 1] * torque[0] + p[:, 2] * torque[1], lo, hi)
         u = u + _fit(u, p[:, 3] * torque[2], lo, hi)
         w = _safe_sqrt(jnp.clip(u, lo, hi))
         if rotor_speed is None:
@@ -259,6 +284,12 @@ def _flat(reference: Any, t: Array, dtype: Any) -> FlatOutput:
     return _astype(reference(t), dtype)
 
 
+def _at_rest(reference: Any) -> bool:
+    """Whether the reference rests at a fixed pose (a `Hover`): a static property of its type,
+    so a controller drops the feed-forward terms that are then exactly zero."""
+    return type(reference) is Hover
+
+
 def _attitude_from_force(force: Array, yaw: Array) -> Array:
     """(3, 3) desired attitude: z axis along force (3,), ZYX yaw `yaw` (x axis in the vertical
     plane of the heading): the frame of `jaxquad.flatness`, so that the controllers' desired
@@ -306,7 +337,7 @@ class PDHover(Policy, _Replace):
         ref = _flat(c.reference, t, dtype)
         p = c.params
         euler = quat_to_euler(state.quat)
-        euler_dot = euler_rate_matrix(euler) @ state.omega
+        euler_dot = _matvec3(euler_rate_matrix(euler), state.omega)
         tilt = jnp.maximum(jnp.cos(euler[0]) * jnp.cos(euler[1]), c.min_tilt_cos)
         acc_z = c.kd_z * (ref.vel[2] - state.vel[2]) + c.kp_z * (ref.pos[2] - state.pos[2])
         thrust = p.mass * (p.gravity + acc_z) / tilt
@@ -314,7 +345,7 @@ class PDHover(Policy, _Replace):
         yaw_err = jnp.arctan2(jnp.sin(yaw_err), jnp.cos(yaw_err))
         err = jnp.stack([-euler[0], -euler[1], yaw_err])
         err_dot = jnp.stack([-euler_dot[0], -euler_dot[1], ref.yaw_rate - euler_dot[2]])
-        torque = p.inertia @ (c.kp_att * err + c.kd_att * err_dot)
+        torque = _matvec3(p.inertia, c.kp_att * err + c.kd_att * err_dot)
         return c.mixer(thrust, torque, state.rotor_speed)
 
 
@@ -400,12 +431,12 @@ class Cascaded(_Tracking):
         ref = _flat(c.reference, t, dtype)
         rot = quat_to_matrix(state.quat)
         force = c._thrust_vector(ref, state, memory.astype(dtype))
-        thrust = jnp.dot(force, rot[:, 2])
+        thrust = _dot3(force, rot[:, 2])
         rot_d = _attitude_from_force(force, ref.yaw)
-        e_att = 2.0 * matrix_to_quat(rot.T @ rot_d)[:3]  # q^-1 (x) q_d, with qw >= 0
+        e_att = 2.0 * matrix_to_quat(_tmatmul(rot, rot_d))[:3]  # q^-1 (x) q_d, with qw >= 0
         j, omega = c.params.inertia, state.omega
         p_term = _rate_limited(c.kp_att * e_att, c.kd_att, c.rate_limit)
-        torque = j @ (p_term - c.kd_att * omega) + jnp.cross(omega, j @ omega)
+        torque = _matvec3(j, p_term - c.kd_att * omega) + cross(omega, _matvec3(j, omega))
         return c.mixer(thrust, torque, state.rotor_speed)
 
 
@@ -459,21 +490,27 @@ class SE3(_Tracking):
         ref = _flat(c.reference, t, dtype)
         rot = quat_to_matrix(state.quat)
         force = c._thrust_vector(ref, state, memory.astype(dtype))
-        thrust = jnp.dot(force, rot[:, 2])
+        thrust = _dot3(force, rot[:, 2])
         rot_d = _attitude_from_force(force, ref.yaw)
-        # The flat outputs' attitude, without drag or rotor terms: the frame of F above.
-        feedforward = inverse_dynamics(c.params.replace(terms=Terms()), ref)
-        omega_d, omega_d_dot = feedforward.omega, feedforward.omega_dot
         omega = state.omega
-        rtrd = rot.T @ rot_d
-        e_r = _vee(rot_d.T @ rot)  # = vee(R_d^T R - R^T R_d) / 2 (`_vee` takes the skew part)
-        e_omega = omega - rtrd @ omega_d
+        e_r = _vee(_tmatmul(rot_d, rot))  # = vee(R_d^T R - R^T R_d) / 2 (the skew part)
         j = c.params.inertia
-        torque = (
-            j @ (_rate_limited(-c.kR * e_r, c.kOmega, c.rate_limit) - c.kOmega * e_omega)
-            + jnp.cross(omega, j @ omega)
-            - j @ (jnp.cross(omega, rtrd @ omega_d) - rtrd @ omega_d_dot)
-        )
+        if _at_rest(c.reference):
+            # Omega_d = Omega_d_dot = 0 exactly: the feed-forward terms vanish.
+            e_omega = omega
+            feedforward = None
+        else:
+            # The flat outputs' attitude, without drag or rotor terms: the frame of F above.
+            inverse = inverse_dynamics(c.params.replace(terms=Terms()), ref)
+            rtrd = _tmatmul(rot, rot_d)
+            omega_d = _matvec3(rtrd, inverse.omega)
+            e_omega = omega - omega_d
+            feedforward = cross(omega, omega_d) - _matvec3(rtrd, inverse.omega_dot)
+        torque = _matvec3(
+            j, _rate_limited(-c.kR * e_r, c.kOmega, c.rate_limit) - c.kOmega * e_omega
+        ) + cross(omega, _matvec3(j, omega))
+        if feedforward is not None:
+            torque = torque - _matvec3(j, feedforward)
         return c.mixer(thrust, torque, state.rotor_speed)
 
 
@@ -679,7 +716,7 @@ def sample_and_hold(policy: Policy, rate: float, dtype: Any = None) -> SampleAnd
 
 def _quat_exp(v: Array) -> Array:
     """Unit quaternion (scalar last) of the rotation vector v (3,); smooth at 0."""
-    t2 = jnp.dot(v, v)
+    t2 = _dot3(v, v)
     small = t2 < 1e-12
     t = jnp.sqrt(jnp.where(small, 1.0, t2))
     s = jnp.where(small, 0.5 - t2 / 48.0, jnp.sin(0.5 * t) / t)
@@ -691,7 +728,7 @@ def _quat_log(q: Array) -> Array:
     """Rotation vector (3,) of a unit quaternion (the short way round); smooth at identity."""
     q = q * jnp.where(q[3] < 0, -1.0, 1.0)
     v, w = q[:3], q[3]
-    n2 = jnp.dot(v, v)
+    n2 = _dot3(v, v)
     small = n2 < 1e-12
     n = jnp.sqrt(jnp.where(small, 1.0, n2))
     w_safe = jnp.where(small, w, 1.0)
@@ -828,7 +865,7 @@ class LQRHover(Policy, _Replace):
     def __call__(self, memory: Any, t: Array, state: State) -> Array:
         c = _astype(self, state.pos.dtype)
         x = error_state(c.trim, state, rotors=self.rotors)
-        return jnp.clip(c.command0 - c.gain @ x, c.w_min, c.w_max)
+        return jnp.clip(c.command0 - _matvec(c.gain, x), c.w_min, c.w_max)
 
 
 def _default_weights(params: Params) -> tuple[np.ndarray, np.ndarray]:

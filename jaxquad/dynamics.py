@@ -8,6 +8,9 @@ d(roll, pitch, yaw)/dt = W(roll, pitch) omega of the seed assignment's equations
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 
@@ -40,13 +43,23 @@ def inverse_inertia(params: Params) -> Array:
     return inv.reshape(inertia.shape)
 
 
+def _same(x: Any) -> Any:
+    return x
+
+
 def _rigid_body(
-    params: Params, inv_inertia: Array, rot: Array, state: State | EulerState, command: Array
+    params: Params,
+    inv_inertia: Array,
+    rot: Array,
+    state: State | EulerState,
+    command: Array,
+    keep: Callable[[Any], Any] = _same,
 ) -> tuple[Array, Array, Array]:
     """Acceleration (world), angular acceleration (body) and rotor acceleration."""
+    rot = keep(rot)
     v_body = rmatvec(rot, state.vel)
     w = effective_rotor_speed(params, state.rotor_speed, command)
-    force, torque = body_wrench(params, w, v_body, state.omega)
+    force, torque = keep(body_wrench(params, w, v_body, state.omega))
     acc = matvec(rot, force) / params.mass
     acc = jnp.stack([acc[0], acc[1], acc[2] - params.gravity])
     omega = state.omega
@@ -56,16 +69,26 @@ def _rigid_body(
 
 
 def dynamics_with(
-    params: Params, inv_inertia: Array, state: State | EulerState, command: Array
+    params: Params,
+    inv_inertia: Array,
+    state: State | EulerState,
+    command: Array,
+    keep: Callable[[Any], Any] = _same,
 ) -> State | EulerState:
-    """`dynamics` with the inverse inertia supplied (computed once outside a rollout)."""
+    """`dynamics` with the inverse inertia supplied (computed once outside a rollout).
+
+    `keep` is applied to the rotation matrix and to the body wrench, the intermediate values
+    that several components of the derivative share: `batch_rollout` passes
+    `jax.lax.optimization_barrier`, so that XLA computes each once per stage instead of
+    fusing a copy into every component that uses it. Values are unchanged.
+    """
     if isinstance(state, EulerState):
         rot = euler_to_matrix(state.euler)
-        acc, omega_dot, rotor_dot = _rigid_body(params, inv_inertia, rot, state, command)
+        acc, omega_dot, rotor_dot = _rigid_body(params, inv_inertia, rot, state, command, keep)
         euler_dot = matvec(euler_rate_matrix(state.euler), state.omega)
         return EulerState(state.vel, acc, euler_dot, omega_dot, rotor_dot)
     rot = quat_to_matrix(state.quat)
-    acc, omega_dot, rotor_dot = _rigid_body(params, inv_inertia, rot, state, command)
+    acc, omega_dot, rotor_dot = _rigid_body(params, inv_inertia, rot, state, command, keep)
     quat_dot = quat_derivative(state.quat, state.omega)
     return State(state.vel, acc, quat_dot, omega_dot, rotor_dot)
 

@@ -87,6 +87,74 @@ def _rk_step(
     return new
 
 
+def _pack(state: Any) -> Array:
+    """Component-first state (leaves (c_i, N)) -> one (sum c_i, N) array."""
+    return jnp.concatenate(jax.tree.leaves(state), axis=0)
+
+
+def _unpack(x: Array, like: Any) -> Any:
+    """Inverse of `_pack`: rows of x back into a pytree shaped like `like`."""
+    leaves, treedef = jax.tree.flatten(like)
+    out, start = [], 0
+    for leaf in leaves:
+        out.append(x[start : start + leaf.shape[0]])
+        start += leaf.shape[0]
+    return jax.tree.unflatten(treedef, out)
+
+
+def _packable(state: Any) -> bool:
+    """Whether every leaf is (c_i, N) with one N and one dtype (then `_pack` applies)."""
+    leaves = jax.tree.leaves(state)
+    return all(x.ndim == 2 for x in leaves) and (len({(x.shape[1], x.dtype) for x in leaves}) == 1)
+
+
+_keep = jax.lax.optimization_barrier
+
+
+def _rk_step_packed(
+    params: Params,
+    inv_inertia: Array,
+    x: Array,
+    like: Any,
+    command_fn: CommandFn,
+    t: Array,
+    dt: Array,
+    tableau: Tableau,
+) -> Array:
+    """`_rk_step` on a packed component-first state x ((components, N)), for batches.
+
+    The same arithmetic as `_rk_step`, in the same order. XLA on the CPU runs the fused
+    kernels of the scan body one after another, and left to itself fuses a copy of a shared
+    value (a stage state, the command, the rotation matrix, the wrench) into every kernel
+    that reads it, recomputing it once per state component. Optimization barriers around
+    those values have each computed once per stage; the packed state makes each stage's
+    state and derivative one array, updated by one kernel.
+    """
+    derivs: list[Array] = []
+    command = None
+    for i, c_i in enumerate(tableau.c):
+        xi = x
+        for coef, k in zip(tableau.a[i], derivs, strict=False):
+            if coef != 0.0:
+                xi = xi + (coef * dt) * k
+        if i > 0:
+            xi = _keep(xi)
+        stage = _unpack(xi, like)
+        command = _keep(command_fn(t + c_i * dt, stage))
+        k = _pack(dynamics_with(params, inv_inertia, stage, command, _keep))
+        derivs.append(_keep(k))
+    new = x
+    for coef, k in zip(tableau.b, derivs, strict=True):
+        new = new + (coef * dt) * k
+    new = _unpack(new, like)
+    if isinstance(new, State):
+        new = new.replace(quat=normalize_quat(new.quat))
+    if not params.terms.motor_lag:
+        # Instant rotors: the state's rotor speeds are the (last) saturated command.
+        new = new.replace(rotor_speed=saturate(params, command).astype(new.rotor_speed.dtype))
+    return _pack(new)
+
+
 def step(
     params: Params,
     state: State | EulerState,
@@ -152,6 +220,7 @@ def _scan_rollout(
     save: str | int,
     steps: int,
     memory: bool = False,
+    packed: bool = False,
 ) -> Any:
     tableau = _tableau(method)
     every = _save_every(save, steps)
@@ -160,39 +229,50 @@ def _scan_rollout(
     dt = jnp.asarray(dt, dtype)
     t0 = jnp.asarray(t0, dtype)
 
+    if packed and _packable(state0):
+        like = state0
+        to_carry, from_carry = _pack, lambda x: _unpack(x, like)
+
+        def advance(state, fn, t):
+            return _rk_step_packed(params, inv_inertia, state, like, fn, t, dt, tableau)
+    else:
+        to_carry = from_carry = lambda x: x
+
+        def advance(state, fn, t):
+            return _rk_step(params, inv_inertia, state, fn, t, dt, tableau)
+
     if policy is not None:
         memory0 = policy.init(state0, t0)
-        carry0 = (state0, memory0)
+        carry0 = (to_carry(state0), memory0)
 
         def one(carry, k):
             state, memory = carry
             t = t0 + k.astype(dtype) * dt
-            memory = policy.update(memory, t, state, dt)
-            state = _rk_step(
-                params, inv_inertia, state, lambda tt, s: policy(memory, tt, s), t, dt, tableau
-            )
+            memory = policy.update(memory, t, from_carry(state), dt)
+            state = advance(state, lambda tt, s: policy(memory, tt, s), t)
             return (state, memory), None
 
         xs = jnp.arange(steps)
     else:
-        carry0 = (state0, ())
+        carry0 = (to_carry(state0), ())
         commands = jnp.asarray(commands, dtype)
 
         def one(carry, inputs):
             state, memory = carry
             k, command = inputs
             t = t0 + k.astype(dtype) * dt
-            state = _rk_step(params, inv_inertia, state, lambda tt, s: command, t, dt, tableau)
+            state = advance(state, lambda tt, s: command, t)
             return (state, memory), None
 
         xs = (jnp.arange(steps), commands)
 
     def block(carry, xs_block):
         carry, _ = jax.lax.scan(one, carry, xs_block)
-        return carry, carry[0]
+        return carry, from_carry(carry[0])
 
     blocks = jax.tree.map(lambda x: x.reshape((steps // every, every) + x.shape[1:]), xs)
     (final, memory_final), saved = jax.lax.scan(block, carry0, blocks)
+    final = from_carry(final)
     if save == "final":
         out = final
     else:
@@ -384,6 +464,7 @@ def _block_rollout(params, state0, commands, policy, dt, t0, *, method, save, st
         save=save,
         steps=steps,
         memory=memory,
+        packed=True,
     )
     return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), out)
 

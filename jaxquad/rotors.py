@@ -46,14 +46,31 @@ def motor_derivative(params: Params, rotor_speed: Array, command: Array) -> Arra
     return (saturate(params, command) - rotor_speed) / params.motor_tau
 
 
-def _balanced_dot(arm: Array, value: Array) -> Array:
+def _rotor_sum(x: Array, unrolled: bool) -> Array:
+    """sum_i x_i over the rotor (first) axis.
+
+    unrolled (static): written out rotor by rotor, so that the sum is element-wise arithmetic
+    that XLA fuses with its neighbours. That is what the rotor speeds of a lagged motor want,
+    which change at every integrator stage. Otherwise a reduction, which XLA computes once
+    and shares wherever the rotor speeds are the same (a held command at every stage).
+    Measured on the CPU with `batch_rollout`; the values agree to rounding.
+    """
+    if not unrolled:
+        return jnp.sum(x, axis=0)
+    total = x[0]
+    for i in range(1, x.shape[0]):
+        total = total + x[i]
+    return total
+
+
+def _balanced_dot(arm: Array, value: Array, unrolled: bool) -> Array:
     """sum_i arm_i value_i, as (positive part) - (negative part).
 
     Mirror-symmetric terms then cancel exactly even when the compiler fuses multiply-adds,
     so a symmetric vehicle at hover feels exactly zero torque.
     """
-    positive = jnp.sum(jnp.maximum(arm, 0.0) * value, axis=0)
-    negative = jnp.sum(jnp.maximum(-arm, 0.0) * value, axis=0)
+    positive = _rotor_sum(jnp.maximum(arm, 0.0) * value, unrolled)
+    negative = _rotor_sum(jnp.maximum(-arm, 0.0) * value, unrolled)
     return positive - negative
 
 
@@ -74,13 +91,14 @@ def body_wrench(params: Params, w: Array, v_body: Array, omega: Array) -> tuple[
     rx, ry, rz = r[:, 0], r[:, 1], r[:, 2]  # (R,)
     w2 = w * w
     thrust = params.k_thrust * w2  # (R,)
-    total = jnp.sum(thrust, axis=0)
+    unrolled = params.terms.motor_lag
+    total = _rotor_sum(thrust, unrolled)
     zero = jnp.zeros_like(total)
     # sum_i r_i x (0, 0, T_i) = (sum y_i T_i, -sum x_i T_i, 0)
     fx, fy, fz = zero, zero, total
-    tx = _balanced_dot(ry, thrust)
-    ty = -_balanced_dot(rx, thrust)
-    tz = params.k_torque * _balanced_dot(params.rotor_directions, w2)
+    tx = _balanced_dot(ry, thrust, unrolled)
+    ty = -_balanced_dot(rx, thrust, unrolled)
+    tz = params.k_torque * _balanced_dot(params.rotor_directions, w2, unrolled)
 
     if params.terms.drag:
         fx = fx - params.drag[0] * v_body[0]
@@ -93,16 +111,16 @@ def body_wrench(params: Params, w: Array, v_body: Array, omega: Array) -> tuple[
         hx = -w * kd[0] * (v_body[0] + q * rz - rr * ry)
         hy = -w * kd[1] * (v_body[1] + rr * rx - p * rz)
         hz = -w * kd[2] * (v_body[2] + p * ry - q * rx)
-        fx = fx + jnp.sum(hx, axis=0)
-        fy = fy + jnp.sum(hy, axis=0)
-        fz = fz + jnp.sum(hz, axis=0)
-        tx = tx + jnp.sum(ry * hz - rz * hy, axis=0)
-        ty = ty + jnp.sum(rz * hx - rx * hz, axis=0)
-        tz = tz + jnp.sum(rx * hy - ry * hx, axis=0)
+        fx = fx + _rotor_sum(hx, unrolled)
+        fy = fy + _rotor_sum(hy, unrolled)
+        fz = fz + _rotor_sum(hz, unrolled)
+        tx = tx + _rotor_sum(ry * hz - rz * hy, unrolled)
+        ty = ty + _rotor_sum(rz * hx - rx * hz, unrolled)
+        tz = tz + _rotor_sum(rx * hy - ry * hx, unrolled)
     if params.terms.gyroscopic:
         # Rotor i spins about -s_i z_B (its reaction torque is +s_i about z_B), so the rotors'
         # angular momentum is h = -J_r sum_i s_i w_i e_z and the body feels -omega x h.
-        spin = params.rotor_inertia * _balanced_dot(params.rotor_directions, w)
+        spin = params.rotor_inertia * _balanced_dot(params.rotor_directions, w, unrolled)
         tx = tx + spin * omega[1]
         ty = ty - spin * omega[0]
     return jnp.stack([fx, fy, fz]), jnp.stack([tx, ty, tz])

@@ -96,6 +96,11 @@ def cross(a: Array, b: Array) -> Array:
     )
 
 
+def _dot3(a: Array, b: Array) -> Array:
+    """a . b over the first (component) axis of two 3-vectors, written out (no reduction)."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
 def matvec(m: Array, v: Array) -> Array:
     """m @ v for m (3, 3, ...) and v (3, ...); trailing axes broadcast.
 
@@ -121,7 +126,7 @@ def quat_multiply(a: Array, b: Array) -> Array:
     av, aw = a[:3], a[3]
     bv, bw = b[:3], b[3]
     vec = aw * bv + bw * av + cross(av, bv)
-    return jnp.concatenate([vec, (aw * bw - jnp.sum(av * bv, axis=0))[None]])
+    return jnp.concatenate([vec, (aw * bw - _dot3(av, bv))[None]])
 
 
 def quat_conjugate(q: Array) -> Array:
@@ -130,7 +135,7 @@ def quat_conjugate(q: Array) -> Array:
 
 def normalize_quat(q: Array) -> Array:
     """q / |q| (a quaternion of zero norm is returned unchanged)."""
-    n2 = jnp.sum(q * q, axis=0, keepdims=True)
+    n2 = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])[None]
     return q / jnp.where(n2 > 0, jnp.sqrt(jnp.where(n2 > 0, n2, 1.0)), 1.0)
 
 
@@ -198,7 +203,13 @@ def matrix_to_quat(m: Array) -> Array:
         ]
     )
     k = jnp.argmax(diag)
-    q = candidates[k] / (2.0 * _safe_sqrt(jnp.maximum(diag[k], 1e-30)))
+    # candidates[k] and diag[k] by selection, not indexing: under `vmap` a select stays
+    # element-wise where an index would become a gather.
+    candidate, largest = candidates[3], diag[3]
+    for i in (2, 1, 0):
+        candidate = jnp.where(k == i, candidates[i], candidate)
+        largest = jnp.where(k == i, diag[i], largest)
+    q = candidate / (2.0 * _safe_sqrt(jnp.maximum(largest, 1e-30)))
     return q * jnp.where(q[3] < 0, -1.0, 1.0)
 
 
@@ -267,7 +278,7 @@ def quat_derivative(q: Array, omega: Array) -> Array:
     """dq/dt = q (x) (omega, 0) / 2 for body rates omega and a body->world quaternion q."""
     qv, qw = q[:3], q[3]
     vec = 0.5 * (qw * omega + cross(qv, omega))
-    return jnp.concatenate([vec, (-0.5 * jnp.sum(qv * omega, axis=0))[None]])
+    return jnp.concatenate([vec, (-0.5 * _dot3(qv, omega))[None]])
 
 
 def to_euler_state(state: State) -> EulerState:
