@@ -6,69 +6,21 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 from pathlib import Path
 
+from jaxquad.cli_options import integer, name_list, number
 from jaxquad.errors import UserError
 
 __all__ = ["add_bench_parser"]
 
 
-def _int_at_least(option: str, low: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"{option}: expected a whole number, got {text!r}"
-            ) from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"{option}: must be at least {low}, got {text}")
-        return value
-
-    return parse
-
-
 def _sizes(text: str) -> list[int]:
     """One or more batch sizes, comma separated (several --n values are joined)."""
-    parse = _int_at_least("--n", 1)
+    parse = integer(1)
     parts = [p for p in text.split(",") if p.strip()]
     if not parts:
-        raise argparse.ArgumentTypeError(f"--n: expected batch sizes, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected batch sizes, got {text!r}")
     return [parse(p.strip()) for p in parts]
-
-
-def _positive_float(option: str):
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{option}: expected a number, got {text!r}") from None
-        if not math.isfinite(value) or value <= 0:
-            raise argparse.ArgumentTypeError(f"{option}: must be a positive number, got {text}")
-        return value
-
-    return parse
-
-
-def _name_list(option: str, known: tuple[str, ...]):
-    """Comma-separated names from `known`, or 'all', or 'none'."""
-
-    def parse(text: str) -> tuple[str, ...]:
-        text = text.strip()
-        if text == "all":
-            return known
-        if text == "none":
-            return ()
-        names = [p.strip() for p in text.split(",") if p.strip()]
-        for name in names:
-            if name not in known:
-                raise argparse.ArgumentTypeError(
-                    f"{option}: unknown name {name!r} (choose from {', '.join(known)}, all or none)"
-                )
-        return tuple(dict.fromkeys(names))
-
-    return parse
 
 
 def add_bench_parser(sub) -> None:
@@ -96,16 +48,16 @@ def add_bench_parser(sub) -> None:
     bench.add_argument(
         "--steps",
         metavar="T",
-        type=_int_at_least("--steps", 1),
+        type=integer(1),
         help=f"steps per rollout (default {d.steps})",
     )
     bench.add_argument(
-        "--dt", metavar="S", type=_positive_float("--dt"), help=f"step, s (default {d.dt:g})"
+        "--dt", metavar="S", type=number("positive"), help=f"step, s (default {d.dt:g})"
     )
     bench.add_argument(
         "--repeats",
         metavar="K",
-        type=_int_at_least("--repeats", 1),
+        type=integer(1),
         help=f"timed runs per measurement, the median is reported (default {d.repeats}; "
         "the slow baselines run at most 3)",
     )
@@ -116,21 +68,21 @@ def add_bench_parser(sub) -> None:
     bench.add_argument(
         "--baselines",
         metavar="LIST",
-        type=_name_list("--baselines", BASELINES),
+        type=name_list(BASELINES),
         help=f"comma-separated from {','.join(BASELINES)}, or all (default) or none; "
         "baselines that are not installed are skipped with a note",
     )
     bench.add_argument(
         "--terms",
         metavar="LIST",
-        type=_name_list("--terms", TERM_NAMES),
+        type=name_list(TERM_NAMES),
         help="optional force terms switched on for the seed004 vehicle, comma-separated from "
         f"{','.join(TERM_NAMES)}, or all or none (default motor_lag)",
     )
     bench.add_argument(
         "--devices",
         metavar="D",
-        type=_int_at_least("--devices", 1),
+        type=integer(1),
         help="also time D CPU devices against 1 (a child process with "
         "XLA_FLAGS=--xla_force_host_platform_device_count=D; first method and dtype, "
         "N >= 1000); default 1: no sharded run",
@@ -143,13 +95,13 @@ def add_bench_parser(sub) -> None:
     bench.add_argument(
         "--grad-n",
         metavar="N",
-        type=_int_at_least("--grad-n", 1),
+        type=integer(1),
         help=f"vehicles of the gradient run (default {d.grad_n})",
     )
     bench.add_argument(
         "--grad-steps",
         metavar="T",
-        type=_int_at_least("--grad-steps", 1),
+        type=integer(1),
         help=f"steps of the gradient run (default {d.grad_steps})",
     )
     bench.add_argument("--json", metavar="FILE", type=Path, help="write the results as JSON")

@@ -7,12 +7,12 @@ culprit and exit status 2; nothing is guessed.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import NoReturn
 
+from jaxquad.cli_options import add_vehicle_options, load_vehicle, number, whole_steps
 from jaxquad.errors import UserError
 
 __all__ = ["main"]
@@ -28,40 +28,6 @@ class _Parser(argparse.ArgumentParser):
         raise UserError(f"{self.prog}: error: {message}")
 
 
-def _positive_float(option: str):
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{option}: expected a number, got {text!r}") from None
-        if not math.isfinite(value) or value <= 0:
-            raise argparse.ArgumentTypeError(f"{option}: must be a positive number, got {text}")
-        return value
-
-    return parse
-
-
-def _add_vehicle_options(parser: argparse.ArgumentParser) -> None:
-    group = parser.add_mutually_exclusive_group()
-    group.add_argument(
-        "--preset", metavar="NAME", help="preset vehicle (see `jaxquad presets`; default seed004)"
-    )
-    group.add_argument(
-        "--params", metavar="FILE", type=Path, help="vehicle parameter file, TOML or JSON"
-    )
-
-
-def _load_vehicle(args: argparse.Namespace, dtype=None):
-    from jaxquad.params import PRESETS, load_params, preset
-
-    if args.params is not None:
-        return load_params(args.params, dtype=dtype)
-    name = args.preset or "seed004"
-    if name not in PRESETS:
-        raise UserError(f"--preset {name}: unknown preset (available: {', '.join(PRESETS)})")
-    return preset(name, dtype=dtype)
-
-
 def _build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="jaxquad", description="Batched, differentiable multirotor dynamics.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
@@ -75,7 +41,7 @@ def _build_parser() -> argparse.ArgumentParser:
         "z, vx, vy, vz, qx, qy, qz, qw, p, q, r, w1..wR, roll, pitch, yaw) or an NPZ with the "
         "same names.",
     )
-    _add_vehicle_options(sim)
+    add_vehicle_options(sim)
     source = sim.add_mutually_exclusive_group(required=True)
     source.add_argument("--scenario", metavar="NAME", help="built-in rotor speed profile: seed004")
     source.add_argument(
@@ -95,11 +61,11 @@ def _build_parser() -> argparse.ArgumentParser:
         "--duration",
         metavar="S",
         required=True,
-        type=_positive_float("--duration"),
+        type=number("positive"),
         help="simulated time, s",
     )
     sim.add_argument(
-        "--dt", metavar="S", required=True, type=_positive_float("--dt"), help="integrator step, s"
+        "--dt", metavar="S", required=True, type=number("positive"), help="integrator step, s"
     )
     sim.add_argument(
         "--integrator",
@@ -155,21 +121,12 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _steps(duration: float, dt: float) -> int:
-    if dt > duration:
-        raise UserError(f"--dt {dt:g}: longer than --duration {duration:g}")
-    steps = round(duration / dt)
-    if abs(steps * dt - duration) > 1e-9 * duration:
-        raise UserError(f"--duration {duration:g}: not a whole number of steps of --dt {dt:g}")
-    return steps
-
-
 def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.out.suffix.lower() not in (".csv", ".npz"):
         raise UserError(f"--out {args.out}: output must end in .csv or .npz")
     if args.plot is not None and args.plot.suffix.lower() != ".png":
         raise UserError(f"--plot {args.plot}: plot file must end in .png")
-    steps = _steps(args.duration, args.dt)
+    steps = whole_steps(args.duration, args.dt)
     if args.controller is None:
         for name in _CLOSED_LOOP_OPTIONS:
             if getattr(args, name) is not None:
@@ -195,7 +152,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from jaxquad.scenarios import scenario
 
     # float32 unless --x64, also where the calling process has enabled x64 itself.
-    params = _load_vehicle(args, dtype=jnp.float64 if args.x64 else jnp.float32)
+    params = load_vehicle(args, dtype=jnp.float64 if args.x64 else jnp.float32)
     num_rotors = params.num_rotors
     reference, start = None, {}
     if args.controls is not None:
@@ -264,7 +221,7 @@ _CLOSED_LOOP_OPTIONS = ("trajectory", "radius", "height", "center", "start", "en
 
 def _add_closed_loop_options(sim: argparse.ArgumentParser) -> None:
     """`simulate` options of the closed loop; the trajectory options are those of `track`."""
-    from jaxquad.cli_track import _number, _vector
+    from jaxquad.cli_options import vector
 
     group = sim.add_argument_group(
         "closed loop (with --controller)",
@@ -283,19 +240,19 @@ def _add_closed_loop_options(sim: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--radius",
         metavar="M",
-        type=_number("positive"),
+        type=number("positive"),
         help="circle radius; lemniscate half-width (m)",
     )
-    group.add_argument("--height", metavar="M", type=_number("any"), help="altitude z (m)")
+    group.add_argument("--height", metavar="M", type=number("any"), help="altitude z (m)")
     group.add_argument(
-        "--center", metavar="X,Y", type=_vector(2), help="horizontal centre (m, default 0,0)"
+        "--center", metavar="X,Y", type=vector(2), help="horizontal centre (m, default 0,0)"
     )
-    group.add_argument("--start", metavar="X,Y,Z", type=_vector(3), help="line start (m)")
-    group.add_argument("--end", metavar="X,Y,Z", type=_vector(3), help="line end (m)")
+    group.add_argument("--start", metavar="X,Y,Z", type=vector(3), help="line start (m)")
+    group.add_argument("--end", metavar="X,Y,Z", type=vector(3), help="line end (m)")
     group.add_argument(
         "--rate",
         metavar="HZ",
-        type=_positive_float("--rate"),
+        type=number("positive"),
         help="discrete controller rate, sample and hold (default: at every integrator "
         "stage); 1/rate must be a whole number of --dt",
     )
@@ -321,16 +278,16 @@ def _closed_loop(args: argparse.Namespace, params):
         cx, cy = args.center or (0.0, 0.0)
         reference = traj.hover((cx, cy, args.height or 0.0), args.duration, dtype=dtype)
     else:
-        from jaxquad.cli_track import _build_trajectory, _check_kind
+        from jaxquad.cli_track import build_trajectory, check_kind
 
-        kind = _check_kind(args)
+        kind = check_kind(args)
         if args.controller in ("pd", "lqr"):
             raise UserError(
                 f"--controller {args.controller}: holds a hover only (use --trajectory hover, "
                 f"or --controller cascaded or se3 to track a {kind})"
             )
         try:
-            reference, _ = _build_trajectory(args, kind)
+            reference, _ = build_trajectory(args, kind)
         except UserError:
             raise
         except ValueError as exc:

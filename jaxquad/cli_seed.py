@@ -12,6 +12,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+from jaxquad.cli_options import integer, number
 from jaxquad.errors import UserError
 
 __all__ = ["add_ground_parser", "add_size_parser"]
@@ -44,35 +45,6 @@ _CAR_OPTIONS = {
 STEER_RADIUS_TOLERANCE = 5e-3
 
 
-def _number(kind: str = "any"):
-    """An argparse type: a finite float that is positive, non-negative or any."""
-
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not math.isfinite(value):
-            raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
-        if kind == "positive" and value <= 0:
-            raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-        if kind == "nonneg" and value < 0:
-            raise argparse.ArgumentTypeError(f"must be a non-negative number, got {text}")
-        return value
-
-    return parse
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {text}")
-    return value
-
-
 # --------------------------------------------------------------------------- ground
 
 
@@ -96,38 +68,38 @@ def add_ground_parser(sub: Any) -> None:
         help="the lecture's car: m 1300 kg, yaw inertia 2500 kg m^2, wheelbase 2.5 m, "
         "cg-to-rear 1.3 m, wheel radius 0.3367 m (the options below override it)",
     )
-    car.add_argument("--mass", metavar="KG", type=_number(), help="mass, kg")
+    car.add_argument("--mass", metavar="KG", type=number(), help="mass, kg")
     car.add_argument(
         "--yaw-inertia",
         metavar="KG_M2",
-        type=_number(),
+        type=number(),
         help="moment of inertia about the vertical axis through the centre of mass, kg m^2",
     )
-    car.add_argument("--wheelbase", metavar="M", type=_number(), help="axle to axle, m")
+    car.add_argument("--wheelbase", metavar="M", type=number(), help="axle to axle, m")
     car.add_argument(
         "--cg-to-rear",
         metavar="M",
-        type=_number(),
+        type=number(),
         help="centre of mass ahead of the rear axle, m (0 < value < wheelbase)",
     )
-    car.add_argument("--wheel-radius", metavar="M", type=_number(), help="driven wheel radius, m")
+    car.add_argument("--wheel-radius", metavar="M", type=number(), help="driven wheel radius, m")
     car.add_argument(
         "--wheel-inertia",
         metavar="KG_M2",
-        type=_number(),
+        type=number(),
         help="spin inertia of the driven axle, kg m^2 (default 0: neglected)",
     )
     drive = p.add_argument_group("drive")
     drive.add_argument(
         "--turn-radius",
         metavar="M",
-        type=_number("positive"),
+        type=number("positive"),
         help="radius of the rear axle's circle, m: tan(steer) = wheelbase / radius",
     )
     drive.add_argument(
         "--steer-deg",
         metavar="DEG",
-        type=_number(),
+        type=number(),
         help="steering angle, degrees, 0 < steer < 90 (instead of --turn-radius; if both "
         f"are given they must agree within {100 * STEER_RADIUS_TOLERANCE:g} %%)",
     )
@@ -135,32 +107,32 @@ def add_ground_parser(sub: Any) -> None:
         "--speed-kmh",
         metavar="V",
         required=True,
-        type=_number("positive"),
+        type=number("positive"),
         help="initial rear-axle speed, km/h",
     )
     drive.add_argument(
         "--accel",
         metavar="A",
-        type=_number(),
+        type=number(),
         help="acceleration along the car, m/s^2, non-zero (default: constant speed)",
     )
     drive.add_argument(
         "--until-kmh",
         metavar="V",
-        type=_number("positive"),
+        type=number("positive"),
         help="stop accelerating at this speed, km/h, then hold it (needs --accel)",
     )
     drive.add_argument(
         "--duration",
         metavar="S",
-        type=_number("positive"),
+        type=number("positive"),
         help="simulated time, s (default: the acceleration phase plus one lap at the final "
         "speed; required for --accel without --until-kmh)",
     )
     drive.add_argument(
         "--dt",
         metavar="S",
-        type=_number("positive"),
+        type=number("positive"),
         default=0.01,
         help="RK4 step, s (default 0.01); the instant --until-kmh is reached is added as a sample",
     )
@@ -381,42 +353,40 @@ def add_size_parser(sub: Any) -> None:
         "climb rate sqrt(2 (TR - 1) m g / (rho C_d A_top)) and maximum forward speed "
         "sqrt(2 m g sqrt(TR^2 - 1) / (rho C_d A_top)). SI units.",
     )
-    p.add_argument("--mass", metavar="KG", required=True, type=_number("positive"), help="kg")
-    p.add_argument(
-        "--rotors", metavar="N", required=True, type=_positive_int, help="number of rotors"
-    )
-    p.add_argument("--rotor-radius", metavar="M", required=True, type=_number("positive"), help="m")
+    p.add_argument("--mass", metavar="KG", required=True, type=number("positive"), help="kg")
+    p.add_argument("--rotors", metavar="N", required=True, type=integer(1), help="number of rotors")
+    p.add_argument("--rotor-radius", metavar="M", required=True, type=number("positive"), help="m")
     p.add_argument(
         "--thrust-ratio",
         metavar="TR",
         required=True,
-        type=_number("positive"),
+        type=number("positive"),
         help="maximum thrust over weight, > 1",
     )
     p.add_argument(
         "--top-area",
         metavar="M2",
         required=True,
-        type=_number("positive"),
+        type=number("positive"),
         help="the vehicle's top (plan-view) area for the drag, m^2",
     )
     p.add_argument(
-        "--rho", metavar="KG_M3", type=_number("positive"), default=1.2, help="default 1.2"
+        "--rho", metavar="KG_M3", type=number("positive"), default=1.2, help="default 1.2"
     )
     p.add_argument(
         "--cd",
         metavar="CD",
-        type=_number("positive"),
+        type=number("positive"),
         default=1.3,
         help="drag coefficient of the top area (default 1.3)",
     )
     p.add_argument(
-        "--gravity", metavar="G", type=_number("positive"), default=9.81, help="default 9.81"
+        "--gravity", metavar="G", type=number("positive"), default=9.81, help="default 9.81"
     )
     p.add_argument(
         "--figure-of-merit",
         metavar="FM",
-        type=_number("positive"),
+        type=number("positive"),
         default=1.0,
         help="rotor figure of merit, 0 < FM <= 1, for the hover power (default 1: ideal)",
     )

@@ -3,41 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
+from jaxquad.cli_options import integer, number
 from jaxquad.errors import UserError
 
 __all__ = ["add_sweep_parser"]
-
-
-def _positive_float(option: str):
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{option}: expected a number, got {text!r}") from None
-        if not math.isfinite(value) or value <= 0:
-            raise argparse.ArgumentTypeError(f"{option}: must be a positive number, got {text}")
-        return value
-
-    return parse
-
-
-def _int_at_least(option: str, low: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"{option}: expected a whole number, got {text!r}"
-            ) from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"{option}: must be at least {low}, got {text}")
-        return value
-
-    return parse
 
 
 def add_sweep_parser(sub) -> None:
@@ -62,23 +34,17 @@ def add_sweep_parser(sub) -> None:
     sweep.add_argument(
         "--config", metavar="STUDY.toml", type=Path, help="study file (default: the built-in)"
     )
-    sweep.add_argument(
-        "--n", metavar="N", type=_int_at_least("--n", 1), help="vehicles (default 10000)"
-    )
-    sweep.add_argument(
-        "--duration", metavar="S", type=_positive_float("--duration"), help="flight time, s"
-    )
-    sweep.add_argument("--dt", metavar="S", type=_positive_float("--dt"), help="step, s")
-    sweep.add_argument(
-        "--seed", metavar="K", type=_int_at_least("--seed", 0), help="random seed (default 0)"
-    )
+    sweep.add_argument("--n", metavar="N", type=integer(1), help="vehicles (default 10000)")
+    sweep.add_argument("--duration", metavar="S", type=number("positive"), help="flight time, s")
+    sweep.add_argument("--dt", metavar="S", type=number("positive"), help="step, s")
+    sweep.add_argument("--seed", metavar="K", type=integer(0), help="random seed (default 0)")
     sweep.add_argument("--controller", choices=CONTROLLERS, help="controller (default se3)")
     sweep.add_argument("--x64", action="store_true", help="compute in float64")
     sweep.add_argument("--out", metavar="DIR", type=Path, required=True, help="output folder")
     sweep.add_argument(
         "--chunk",
         metavar="M",
-        type=_int_at_least("--chunk", 1),
+        type=integer(1),
         help="vehicles per chunk written (default 8192)",
     )
     sweep.add_argument("--resume", action="store_true", help="finish the sweep already in --out")
@@ -90,8 +56,8 @@ def add_sweep_parser(sub) -> None:
     dist.add_argument(
         "--coordinator", metavar="HOST:PORT", help="address of process 0's coordinator"
     )
-    dist.add_argument("--num-processes", metavar="P", type=_int_at_least("--num-processes", 1))
-    dist.add_argument("--process-id", metavar="I", type=_int_at_least("--process-id", 0))
+    dist.add_argument("--num-processes", metavar="P", type=integer(1))
+    dist.add_argument("--process-id", metavar="I", type=integer(0))
     dist.add_argument(
         "--distributed",
         action="store_true",

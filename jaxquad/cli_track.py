@@ -10,11 +10,11 @@ row's state flies the trajectory.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 from typing import Any
 
+from jaxquad.cli_options import add_vehicle_options, load_vehicle, number, vector, whole_steps
 from jaxquad.errors import UserError
 
 __all__ = ["add_track_parser"]
@@ -36,45 +36,8 @@ _REQUIRED = {
 }
 
 
-def _number(kind: str):
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not math.isfinite(value):
-            raise argparse.ArgumentTypeError(f"must be finite, got {text}")
-        if kind == "positive" and value <= 0:
-            raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-        return value
-
-    return parse
-
-
-def _vector(n: int):
-    def parse(text: str) -> tuple[float, ...]:
-        parts = text.split(",")
-        if len(parts) != n:
-            raise argparse.ArgumentTypeError(
-                f"expected {n} comma-separated numbers ({','.join('xyz'[:n])}), got {text!r}"
-            )
-        values = []
-        for part in parts:
-            try:
-                value = float(part)
-            except ValueError:
-                raise argparse.ArgumentTypeError(f"not a number: {part.strip()!r}") from None
-            if not math.isfinite(value):
-                raise argparse.ArgumentTypeError(f"values must be finite, got {text!r}")
-            values.append(value)
-        return tuple(values)
-
-    return parse
-
-
 def add_track_parser(sub: Any) -> None:
     """Add the `track` command to the `jaxquad` subparsers."""
-    from jaxquad.cli import _add_vehicle_options
 
     track = sub.add_parser(
         "track",
@@ -100,7 +63,7 @@ def add_track_parser(sub: Any) -> None:
             "defaults to the last t and may extend it (hovering at the last point)."
         ),
     )
-    _add_vehicle_options(track)
+    add_vehicle_options(track)
     track.add_argument(
         "--trajectory",
         metavar=("KIND", "FILE"),
@@ -111,31 +74,31 @@ def add_track_parser(sub: Any) -> None:
     track.add_argument(
         "--radius",
         metavar="M",
-        type=_number("positive"),
+        type=number("positive"),
         help="circle radius; lemniscate half-width (m)",
     )
     track.add_argument(
-        "--height", metavar="M", type=_number("any"), help="circle/lemniscate altitude z (m)"
+        "--height", metavar="M", type=number("any"), help="circle/lemniscate altitude z (m)"
     )
     track.add_argument(
         "--center",
         metavar="X,Y",
-        type=_vector(2),
+        type=vector(2),
         help="circle/lemniscate centre (m, default 0,0)",
     )
-    track.add_argument("--start", metavar="X,Y,Z", type=_vector(3), help="line start (m)")
-    track.add_argument("--end", metavar="X,Y,Z", type=_vector(3), help="line end (m)")
+    track.add_argument("--start", metavar="X,Y,Z", type=vector(3), help="line start (m)")
+    track.add_argument("--end", metavar="X,Y,Z", type=vector(3), help="line end (m)")
     track.add_argument(
         "--duration",
         metavar="S",
-        type=_number("positive"),
+        type=number("positive"),
         help="duration T of the trajectory, s (required except for waypoints)",
     )
     track.add_argument(
         "--dt",
         metavar="S",
         required=True,
-        type=_number("positive"),
+        type=number("positive"),
         help="sample and hold interval, s (the duration must be a whole number of them)",
     )
     track.add_argument(
@@ -179,7 +142,7 @@ def _read_waypoints(path: str) -> tuple[Any, Any]:
     return t, points
 
 
-def _build_trajectory(args: argparse.Namespace, kind: str):
+def build_trajectory(args: argparse.Namespace, kind: str):
     from jaxquad import trajectory as traj
 
     given = {
@@ -207,7 +170,7 @@ def _build_trajectory(args: argparse.Namespace, kind: str):
     return traj.line(args.start, args.end, args.duration), args.duration
 
 
-def _check_kind(args: argparse.Namespace) -> str:
+def check_kind(args: argparse.Namespace) -> str:
     kind, *rest = args.trajectory
     if kind not in KINDS:
         raise UserError(f"--trajectory {kind}: unknown kind (choose from {', '.join(KINDS)})")
@@ -226,13 +189,12 @@ def _first_time(flags: Any, t: Any) -> float | None:
 
 
 def _cmd_track(args: argparse.Namespace) -> int:
-    from jaxquad.cli import _load_vehicle, _steps
 
     if args.out.suffix.lower() not in (".csv", ".npz"):
         raise UserError(f"--out {args.out}: output must end in .csv or .npz")
     if args.plot is not None and args.plot.suffix.lower() != ".png":
         raise UserError(f"--plot {args.plot}: plot file must end in .png")
-    kind = _check_kind(args)
+    kind = check_kind(args)
 
     import jax
 
@@ -243,9 +205,9 @@ def _cmd_track(args: argparse.Namespace) -> int:
     from jaxquad.flatness import feedforward_table
     from jaxquad.io import trajectory_columns, trajectory_table, write_trajectory
 
-    params = _load_vehicle(args, dtype=jnp.float64)
-    trajectory, duration = _build_trajectory(args, kind)
-    steps = _steps(duration, args.dt)
+    params = load_vehicle(args, dtype=jnp.float64)
+    trajectory, duration = build_trajectory(args, kind)
+    steps = whole_steps(duration, args.dt)
     t = np.arange(steps + 1) * args.dt
     ff = feedforward_table(params, trajectory, args.dt, steps + 1)
     inv, commands = ff.inverse, ff.commands

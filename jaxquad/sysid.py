@@ -1623,36 +1623,10 @@ class _Progress:
             self.bar.close()
 
 
-def _nonneg_int(option: str):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"{option}: expected a whole number, got {text!r}"
-            ) from None
-        if value < 0:
-            raise argparse.ArgumentTypeError(f"{option}: must be non-negative, got {text}")
-        return value
-
-    return parse
-
-
-def _positive(option: str):
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{option}: expected a number, got {text!r}") from None
-        if not math.isfinite(value) or value <= 0:
-            raise argparse.ArgumentTypeError(f"{option}: must be a positive number, got {text}")
-        return value
-
-    return parse
-
-
 def add_identify_parser(sub: Any) -> None:
     """Add the `identify` subcommand to an argparse subparsers object."""
+    from jaxquad.cli_options import integer, number
+
     p = sub.add_parser(
         "identify",
         help="fit k_thrust, k_torque, the inertia (...) to flight logs",
@@ -1698,28 +1672,28 @@ def add_identify_parser(sub: Any) -> None:
     p.add_argument(
         "--window",
         metavar="S",
-        type=_positive("--window"),
+        type=number("positive"),
         default=0.4,
         help="multiple-shooting window length, s (default 0.4)",
     )
     p.add_argument(
         "--max-iterations",
         metavar="N",
-        type=_nonneg_int("--max-iterations"),
+        type=integer(0),
         default=30,
         help="Gauss-Newton iterations at most (default 30)",
     )
     p.add_argument(
         "--adam-steps",
         metavar="N",
-        type=_nonneg_int("--adam-steps"),
+        type=integer(0),
         default=10,
         help="Adam steps before Gauss-Newton (default 10)",
     )
     p.add_argument(
         "--max-rows",
         metavar="N",
-        type=_nonneg_int("--max-rows"),
+        type=integer(0),
         default=12000,
         help="log rows the output-error fit uses at most, in windows spread over the logs "
         "(default 12000; 0: all)",
