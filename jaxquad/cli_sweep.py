@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -27,9 +28,14 @@ def add_sweep_parser(sub) -> None:
         "Without --config the embedded default study runs (see the README).",
     )
     group = sweep.add_mutually_exclusive_group()
-    group.add_argument("--preset", metavar="NAME", help="nominal vehicle: a preset")
     group.add_argument(
-        "--params", metavar="FILE", type=Path, help="nominal vehicle: a parameter file"
+        "--preset", metavar="NAME", help="nominal vehicle: a preset (replaces the study's)"
+    )
+    group.add_argument(
+        "--params",
+        metavar="FILE",
+        type=Path,
+        help="nominal vehicle: a parameter file (replaces the study's)",
     )
     sweep.add_argument(
         "--config", metavar="STUDY.toml", type=Path, help="study file (default: the built-in)"
@@ -48,6 +54,13 @@ def add_sweep_parser(sub) -> None:
         help="vehicles per chunk written (default 8192)",
     )
     sweep.add_argument("--resume", action="store_true", help="finish the sweep already in --out")
+    sweep.add_argument(
+        "--cpu-devices",
+        metavar="D",
+        type=integer(1),
+        help="split the host CPU into D devices (default: one per core, unless XLA_FLAGS "
+        "already sets --xla_force_host_platform_device_count); results do not depend on D",
+    )
     sweep.add_argument("--no-plots", action="store_true", help="do not write the PNG plots")
     sweep.add_argument("--quiet", action="store_true", help="no progress bar or table")
     dist = sweep.add_argument_group(
@@ -56,8 +69,10 @@ def add_sweep_parser(sub) -> None:
     dist.add_argument(
         "--coordinator", metavar="HOST:PORT", help="address of process 0's coordinator"
     )
-    dist.add_argument("--num-processes", metavar="P", type=integer(1))
-    dist.add_argument("--process-id", metavar="I", type=integer(0))
+    dist.add_argument(
+        "--num-processes", metavar="P", type=integer(1), help="number of processes (hosts)"
+    )
+    dist.add_argument("--process-id", metavar="I", type=integer(0), help="this process, 0 to P - 1")
     dist.add_argument(
         "--distributed",
         action="store_true",
@@ -130,7 +145,23 @@ def _study(args: argparse.Namespace):
     return study.replace(**changes) if changes else study
 
 
+def _cpu_devices(args: argparse.Namespace) -> None:
+    """One CPU device per core: XLA runs one device's kernels one after another, so on a
+    CPU a sweep over D devices (one block each, in parallel) is up to D times faster. Must
+    run before JAX starts its backends; a device count already in XLA_FLAGS is kept unless
+    --cpu-devices is given."""
+    flag = "--xla_force_host_platform_device_count"
+    flags = os.environ.get("XLA_FLAGS", "")
+    if args.cpu_devices is None and flag in flags:
+        return
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    count = args.cpu_devices or cores or 1
+    kept = " ".join(f for f in flags.split() if not f.startswith(flag))
+    os.environ["XLA_FLAGS"] = f"{kept} {flag}={count}".strip()
+
+
 def _cmd_sweep(args: argparse.Namespace) -> int:
+    _cpu_devices(args)
     _initialize_distributed(args)
     import jax
 

@@ -390,20 +390,23 @@ def test_cli_resume_after_a_kill_gives_the_uninterrupted_summary(tmp_path):
     )
 
 
-def test_two_devices_and_two_processes_give_the_same_summary(tmp_path):
+def test_several_devices_and_two_processes_give_the_same_summary(tmp_path):
     config = small_study(tmp_path, n=2500)
     expected = (_reference(tmp_path, config, chunk=2500) / "summary.json").read_bytes()
     common = ["--config", str(config), "--quiet", "--no-plots", "--chunk", "700"]
+    # XLA_FLAGS' device count is kept; --cpu-devices overrides it.
     two = _cli(
         *common,
         "--out",
         str(tmp_path / "two"),
+        "--cpu-devices",
+        "3",
         timeout=300,
         env_extra={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"},
     )
     assert two.returncode == 0, two.stderr
     run = json.loads((tmp_path / "two" / "run.json").read_text())
-    assert len(run["devices"]) == 2
+    assert len(run["devices"]) == 3
     assert (tmp_path / "two" / "summary.json").read_bytes() == expected
 
     # Two processes on this machine, coordinated by jax.distributed, share the chunks.
