@@ -102,7 +102,10 @@ _FAN = (1, 5, 25, 50, 75, 95, 99)  # percentile bands of the altitude fan chart
 
 @dataclasses.dataclass(frozen=True)
 class Study:
-    """A Monte-Carlo study. Every field has a TOML key of the same name (see the README).
+    """A Monte-Carlo study (`load_study` reads it from TOML: n, seed, duration, dt, integrator
+    and precision at the top; the tables [vehicle]; [controller] name = controller, rate =
+    controller_rate; [spread] distribution and the spreads; [initial] tilt, yaw, rate,
+    velocity; [criteria] settle_position, settle_tilt, hold, diverge; [output] trace_rate).
 
     Attributes:
       n: number of vehicles.  seed: random seed (non-negative integer).
