@@ -58,8 +58,10 @@ def _rigid_body(
     """Acceleration (world), angular acceleration (body) and rotor acceleration."""
     rot = keep(rot)
     v_body = rmatvec(rot, state.vel)
+    if params.terms.drag or params.terms.rotor_drag:
+        v_body = keep(v_body)
     w = effective_rotor_speed(params, state.rotor_speed, command)
-    force, torque = keep(body_wrench(params, w, v_body, state.omega))
+    force, torque = keep(body_wrench(params, w, v_body, state.omega, keep))
     acc = matvec(rot, force) / params.mass
     acc = jnp.stack([acc[0], acc[1], acc[2] - params.gravity])
     omega = state.omega

@@ -347,7 +347,7 @@ def params_axes(params: Params) -> Params:
     return Params(**axes, terms=params.terms)
 
 
-DEFAULT_CHUNK = 1024
+DEFAULT_CHUNK = 512
 
 
 def batch_rollout(

@@ -8,6 +8,9 @@ batch axes (`w` (R, N), vectors (3, N)) and parameter leaves broadcast against t
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 
@@ -74,7 +77,17 @@ def _balanced_dot(arm: Array, value: Array, unrolled: bool) -> Array:
     return positive - negative
 
 
-def body_wrench(params: Params, w: Array, v_body: Array, omega: Array) -> tuple[Array, Array]:
+def _same(x: Any) -> Any:
+    return x
+
+
+def body_wrench(
+    params: Params,
+    w: Array,
+    v_body: Array,
+    omega: Array,
+    keep: Callable[[Any], Any] = _same,
+) -> tuple[Array, Array]:
     """Force and torque on the body, both (3,) in the body frame, except gravity.
 
     Args:
@@ -82,6 +95,8 @@ def body_wrench(params: Params, w: Array, v_body: Array, omega: Array) -> tuple[
       w: (R,) rotor speeds, rad/s.
       v_body: (3,) velocity of the centre of mass relative to the air, body frame, m/s.
       omega: (3,) body rates, rad/s.
+      keep: applied to intermediate values that several components share (see
+        `jaxquad.dynamics.dynamics_with`); the identity by default.
 
     Returns:
       (force, torque): rotor thrust along +z_B, linear body drag, rotor drag (applied at each
@@ -111,6 +126,7 @@ def body_wrench(params: Params, w: Array, v_body: Array, omega: Array) -> tuple[
         hx = -w * kd[0] * (v_body[0] + q * rz - rr * ry)
         hy = -w * kd[1] * (v_body[1] + rr * rx - p * rz)
         hz = -w * kd[2] * (v_body[2] + p * ry - q * rx)
+        hx, hy, hz = keep((hx, hy, hz))
         fx = fx + _rotor_sum(hx, unrolled)
         fy = fy + _rotor_sum(hy, unrolled)
         fz = fz + _rotor_sum(hz, unrolled)

@@ -451,3 +451,27 @@ def test_cli_refuses_bad_closed_loop_options(argv, names, tmp_path, monkeypatch)
     for name in names:
         assert name in err, (name, err)
     assert not (tmp_path / "x.csv").exists()
+
+
+def test_se3_about_a_hover_equals_se3_about_the_same_rest_as_a_line():
+    """SE3 drops the feed-forward of a `Hover` reference (its body rates and angular
+    acceleration are exactly zero): the command equals that for a reference of another type
+    resting at the same point."""
+    p = jq.preset("crazyflie")
+    pos = jnp.array([0.3, -0.2, 1.0])
+    hover = jq.control.make_se3(p, jq.trajectory.Hover(pos=pos, duration=jnp.asarray(5.0)))
+    line = hover.replace(reference=jq.trajectory.line(pos, pos, 5.0))
+    rng = np.random.default_rng(3)
+    n = 16
+    s0 = _stack(jq.hover_state(p), n)
+    s0 = s0.replace(
+        pos=jnp.asarray(rng.normal(0.0, 0.3, (n, 3))),
+        vel=jnp.asarray(rng.normal(0.0, 0.5, (n, 3))),
+        quat=jnp.asarray(Rotation.random(n, random_state=4).as_quat()),
+        omega=jnp.asarray(rng.normal(0.0, 2.0, (n, 3))),
+    )
+    memory = jnp.asarray(rng.normal(0.0, 0.01, (n, 3)))
+    t = jnp.asarray(1.3)
+    got = jax.jit(jax.vmap(hover, in_axes=(0, None, 0)))(memory, t, s0)
+    want = jax.jit(jax.vmap(line, in_axes=(0, None, 0)))(memory, t, s0)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-9)

@@ -401,3 +401,38 @@ def test_return_memory_gives_the_policy_memory_after_the_last_step():
         p, s0b, policy, 1e-3, steps=95, save="final", chunk=2, return_memory=True
     )
     np.testing.assert_allclose(blocked, helds, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("closed_loop", [False, True])
+def test_a_vehicles_result_does_not_depend_on_its_place_in_the_batch(closed_loop):
+    """For a fixed block size, vehicle i of a batch of n equals, to the bit, vehicle i - 1 of
+    the same batch without its first vehicle (float32, the blocked path, the padded last
+    block): nothing in a step mixes vehicles."""
+    p = jq.preset("crazyflie", dtype=jnp.float32)
+    n, steps, chunk = 21, 60, 8
+    rng = np.random.default_rng(5)
+    batch = p.replace(mass=jnp.asarray(rng.uniform(0.9, 1.1, n), jnp.float32) * p.mass)
+    s0 = jq.hover_state(batch)
+    s0 = s0.replace(omega=jnp.asarray(rng.normal(0.0, 2.0, (n, 3)), jnp.float32))
+    if closed_loop:
+        commands = jq.control.sample_and_hold(jq.control.make_controller("se3", p), 500.0)
+    else:
+        commands = jnp.asarray(rng.normal(2000.0, 50.0, (n, steps, 4)), jnp.float32)
+
+    def run(first):
+        cut = jax.tree.map(lambda x: x[first:], s0)
+        cmd = commands if closed_loop else commands[first:]
+        return jq.batch_rollout(
+            batch.replace(mass=batch.mass[first:]),
+            cut,
+            cmd,
+            1e-3,
+            steps=steps,
+            save="final",
+            chunk=chunk,
+            return_memory=True,
+        )
+
+    whole, rest = run(0), run(1)
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(rest), strict=True):
+        np.testing.assert_array_equal(np.asarray(a)[1:], np.asarray(b))
