@@ -14,7 +14,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from jaxquad.params import Params
+from jaxquad.params import Params, Terms
 from jaxquad.rotors import body_wrench, effective_rotor_speed, hover_speed, motor_derivative
 from jaxquad.state import (
     EulerState,
@@ -47,6 +47,12 @@ def _same(x: Any) -> Any:
     return x
 
 
+def _wrench_depends_on_state(terms: Terms) -> bool:
+    """Whether the body wrench depends on the state (lagged rotor speeds, drag, gyroscopic
+    torque) and not on the command alone."""
+    return terms.motor_lag or terms.drag or terms.rotor_drag or terms.gyroscopic
+
+
 def _rigid_body(
     params: Params,
     inv_inertia: Array,
@@ -61,7 +67,11 @@ def _rigid_body(
     if params.terms.drag or params.terms.rotor_drag:
         v_body = keep(v_body)
     w = effective_rotor_speed(params, state.rotor_speed, command)
-    force, torque = keep(body_wrench(params, w, v_body, state.omega, keep))
+    force, torque = body_wrench(params, w, v_body, state.omega, keep)
+    if _wrench_depends_on_state(params.terms):
+        # The wrench depends on the state. (Otherwise it depends on the command alone, and
+        # XLA computes it once for every stage that sees the same command.)
+        force, torque = keep((force, torque))
     acc = matvec(rot, force) / params.mass
     acc = jnp.stack([acc[0], acc[1], acc[2] - params.gravity])
     omega = state.omega
@@ -79,7 +89,7 @@ def dynamics_with(
 ) -> State | EulerState:
     """`dynamics` with the inverse inertia supplied (computed once outside a rollout).
 
-    `keep` is applied to the rotation matrix and to the body wrench, the intermediate values
+    `keep` is applied to the rotation matrix and to the body wrench, intermediate values
     that several components of the derivative share: `batch_rollout` passes
     `jax.lax.optimization_barrier`, so that XLA computes each once per stage instead of
     fusing a copy into every component that uses it. Values are unchanged.

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxquad.dynamics import dynamics_with, inverse_inertia
+from jaxquad.dynamics import _wrench_depends_on_state, dynamics_with, inverse_inertia
 from jaxquad.params import Params, leaf_ndims
 from jaxquad.policy import Policy, as_policy
 from jaxquad.rotors import saturate
@@ -120,6 +120,7 @@ def _rk_step_packed(
     t: Array,
     dt: Array,
     tableau: Tableau,
+    per_stage: bool = True,
 ) -> Array:
     """`_rk_step` on a packed component-first state x ((components, N)), for batches.
 
@@ -128,7 +129,8 @@ def _rk_step_packed(
     value (a stage state, the command, the rotation matrix, the wrench) into every kernel
     that reads it, recomputing it once per state component. Optimization barriers around
     those values have each computed once per stage; the packed state makes each stage's
-    state and derivative one array, updated by one kernel.
+    state and derivative one array, updated by one kernel. per_stage: whether command_fn
+    computes the command at each stage (a policy; an array command is one value per step).
     """
     derivs: list[Array] = []
     command = None
@@ -140,7 +142,9 @@ def _rk_step_packed(
         if i > 0:
             xi = _keep(xi)
         stage = _unpack(xi, like)
-        command = _keep(command_fn(t + c_i * dt, stage))
+        command = command_fn(t + c_i * dt, stage)
+        if per_stage:
+            command = _keep(command)
         k = _pack(dynamics_with(params, inv_inertia, stage, command, _keep))
         derivs.append(_keep(k))
     new = x
@@ -234,7 +238,8 @@ def _scan_rollout(
         to_carry, from_carry = _pack, lambda x: _unpack(x, like)
 
         def advance(state, fn, t):
-            return _rk_step_packed(params, inv_inertia, state, like, fn, t, dt, tableau)
+            per_stage = policy is not None  # an array command is the same at every stage
+            return _rk_step_packed(params, inv_inertia, state, like, fn, t, dt, tableau, per_stage)
     else:
         to_carry = from_carry = lambda x: x
 
@@ -464,7 +469,10 @@ def _block_rollout(params, state0, commands, policy, dt, t0, *, method, save, st
         save=save,
         steps=steps,
         memory=memory,
-        packed=True,
+        # A command array with a wrench of the command alone: the wrench is the same at
+        # every stage of a step and the plain step computes it once; otherwise the packed
+        # step (measured faster in both cases).
+        packed=policy is not None or _wrench_depends_on_state(params.terms),
     )
     return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), out)
 
