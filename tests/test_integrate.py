@@ -393,7 +393,7 @@ def test_return_memory_gives_the_policy_memory_after_the_last_step():
     assert counts.shape == (n,) and helds.shape == (n, 4)
     for i in range(n):
         _, (c_i, h_i) = jq.rollout(
-            p, jax.tree.map(lambda x: x[i], s0b), policy, 1e-3, steps=95, return_memory=True
+            p, jax.tree.map(lambda x, i=i: x[i], s0b), policy, 1e-3, steps=95, return_memory=True
         )
         assert int(counts[i]) == int(c_i) == 95
         np.testing.assert_allclose(helds[i], h_i, rtol=1e-12)

@@ -636,7 +636,8 @@ def test_seed004_allocation_gives_plus_formulas(w):
     thrust, roll, pitch, yaw = np.asarray(jaxquad.allocation_matrix(p)) @ (w**2)
     w1, w2, w3, w4 = w**2
     scale = k * l * max(np.max(w**2), 1.0)
-    np.testing.assert_allclose(thrust, k * (w1 + w2 + w3 + w4), rtol=1e-12)
+    # atol: relative to the largest term, so that subnormal squares do not count.
+    np.testing.assert_allclose(thrust, k * (w1 + w2 + w3 + w4), rtol=1e-12, atol=1e-15 * scale)
     np.testing.assert_allclose(roll, k * l * (w4 - w2), rtol=1e-12, atol=1e-15 * scale)
     np.testing.assert_allclose(pitch, k * l * (w3 - w1), rtol=1e-12, atol=1e-15 * scale)
     np.testing.assert_allclose(yaw, b * (w1 - w2 + w3 - w4), rtol=1e-12, atol=1e-15 * scale)

@@ -394,22 +394,8 @@ def test_several_devices_and_two_processes_give_the_same_summary(tmp_path):
     config = small_study(tmp_path, n=2500)
     expected = (_reference(tmp_path, config, chunk=2500) / "summary.json").read_bytes()
     common = ["--config", str(config), "--quiet", "--no-plots", "--chunk", "700"]
-    # XLA_FLAGS' device count is kept; --cpu-devices overrides it.
-    two = _cli(
-        *common,
-        "--out",
-        str(tmp_path / "two"),
-        "--cpu-devices",
-        "3",
-        timeout=300,
-        env_extra={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"},
-    )
-    assert two.returncode == 0, two.stderr
-    run = json.loads((tmp_path / "two" / "run.json").read_text())
-    assert len(run["devices"]) == 3
-    assert (tmp_path / "two" / "summary.json").read_bytes() == expected
-
-    # Two processes on this machine, coordinated by jax.distributed, share the chunks.
+    # Two processes on this machine, coordinated by jax.distributed, share the chunks; each
+    # splits the CPU into 3 devices (--cpu-devices overrides the XLA_FLAGS device count).
     with socket.socket() as s:
         s.bind(("localhost", 0))
         port = s.getsockname()[1]
@@ -427,15 +413,21 @@ def test_several_devices_and_two_processes_give_the_same_summary(tmp_path):
                 *dist,
                 "--process-id",
                 str(i),
+                "--cpu-devices",
+                "3",
             ],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
+            env=dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2"),
         )
         for i in range(2)
     ]
     outs = [p.communicate(timeout=300) for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
     assert (tmp_path / "multi" / "summary.json").read_bytes() == expected
-    # Process 0 ran chunks 0 and 2 of the four (700 + 700 vehicles), process 1 the others.
-    assert json.loads((tmp_path / "multi" / "run.json").read_text())["vehicles_simulated"] == 1400
+    # Process 0 ran chunks 0 and 2 of the four (700 + 700 vehicles) on its 3 devices,
+    # process 1 the others.
+    run = json.loads((tmp_path / "multi" / "run.json").read_text())
+    assert run["vehicles_simulated"] == 1400 and len(run["devices"]) == 3
+    assert run["processes"] == 2
