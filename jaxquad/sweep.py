@@ -71,6 +71,8 @@ __all__ = [
     "plot_sweep",
     "spearman",
     "trace_times",
+    "reference_trajectory",
+    "TRAJECTORIES",
     "Recorder",
     "RecorderMemory",
     "DEFAULT_CHUNK",
@@ -129,6 +131,10 @@ class Study:
         last `hold` seconds (settle_time <= duration - hold).
       diverge: m, a vehicle farther than this from the hover point (or non-finite) diverged.
       trace_rate: Hz, altitude samples per vehicle for the fan chart (0: none).
+      trajectory: what the vehicles fly: "hover" at the origin, or one lap of a "circle" or
+        "lemniscate" of `radius` m (half-width) in the horizontal plane z = 0, rest to rest
+        over the whole flight, starting at the origin. Distances (settle, diverge, final
+        error, altitude lost) are measured from the reference position at each time.
     """
 
     n: int = 10_000
@@ -160,6 +166,8 @@ class Study:
     hold: float = 1.0
     diverge: float = 50.0
     trace_rate: float = 20.0
+    trajectory: str = "hover"
+    radius: float = 1.0
     source: str | None = dataclasses.field(default=None, compare=False)
 
     @property
@@ -191,8 +199,10 @@ _SECTIONS = {
     "initial": ("tilt", "yaw", "rate", "velocity"),
     "criteria": ("settle_position", "settle_tilt", "hold", "diverge"),
     "controller": ("name", "rate"),
+    "reference": ("trajectory", "radius"),
     "output": ("trace_rate",),
 }
+TRAJECTORIES = ("hover", "circle", "lemniscate")
 _TOP = ("n", "seed", "duration", "dt", "integrator", "precision")
 
 
@@ -301,6 +311,13 @@ def study_from_dict(values: Mapping[str, Any], source: str | None = None) -> Stu
             raise UserError(
                 f"{_at(source, 'output.trace_rate')}: more than {_MAX_TRACE} samples per vehicle"
             )
+    trajectory = _choice(get["trajectory"], "reference.trajectory", source, TRAJECTORIES)
+    radius = _number(get["radius"], "reference.radius", source, strict=True)
+    if trajectory != "hover" and controller in ("pd", "lqr"):
+        raise UserError(
+            f"{_at(source, 'controller.name')}: {controller} holds a hover only (use se3 or "
+            f"cascaded to track a {trajectory})"
+        )
     vehicle = get["vehicle"]
     if not isinstance(vehicle, Mapping):
         raise UserError(f"{_at(source, 'vehicle')}: expected a table")
@@ -325,6 +342,8 @@ def study_from_dict(values: Mapping[str, Any], source: str | None = None) -> Stu
         hold=hold,
         diverge=diverge,
         trace_rate=trace_rate,
+        trajectory=trajectory,
+        radius=radius,
         source=source,
     )
     _nominal_values(study)  # validate the vehicle now, naming the study file
@@ -410,7 +429,7 @@ def study_to_toml(study: Study) -> str:
     lines += [f"rate = {_toml(study.controller_rate)}"]
     lines += ["", "[spread]", f"distribution = {_toml(study.distribution)}"]
     lines += [f"{k} = {_toml(study.spread[k])}" for k in SWEPT]
-    for section in ("initial", "criteria", "output"):
+    for section in ("initial", "criteria", "reference", "output"):
         lines += ["", f"[{section}]"]
         lines += [f"{k} = {_toml(getattr(study, k))}" for k in _SECTIONS[section]]
     return "\n".join(lines) + "\n"
@@ -610,13 +629,14 @@ class Recorder(Policy):
     state at the step's start and the policy's command there.
 
     Attributes:
-      policy: the controller.  target: (3,) hover point, m.
+      policy: the controller.  reference: the trajectory flown (`jaxquad.trajectory`);
+        distances are measured from ``reference.position(t)``.
       w_low, w_high: () a rotor command at or below w_low or at or above w_high is at a bound.
       settle_position: () m.  settle_cos: () cos of the settle tilt.
     """
 
     policy: Any
-    target: Array
+    reference: Any
     w_low: Array
     w_high: Array
     settle_position: Array
@@ -628,7 +648,7 @@ class Recorder(Policy):
         zero = jnp.zeros((), dtype)
         return RecorderMemory(
             inner=self.policy.init(state0, t0),
-            min_z=state0.pos[2],
+            min_z=(state0.pos - self.reference.position(t0))[2].astype(dtype),
             min_cos=zero + 1.0,
             max_error=zero,
             saturated=zero,
@@ -640,12 +660,13 @@ class Recorder(Policy):
         inner = self.policy.update(memory.inner, t, state, dt)
         command = self.policy(inner, t, state)
         at_bound = jnp.any((command <= self.w_low) | (command >= self.w_high))
-        error = jnp.sqrt(jnp.sum((state.pos - self.target.astype(dtype)) ** 2))
+        offset = state.pos - self.reference.position(t).astype(dtype)
+        error = jnp.sqrt(jnp.sum(offset**2))
         cos = _tilt_cos(state.quat)
         settled = (error <= self.settle_position) & (cos >= self.settle_cos)
         return RecorderMemory(
             inner=inner,
-            min_z=jnp.minimum(memory.min_z, state.pos[2]),
+            min_z=jnp.minimum(memory.min_z, offset[2]),
             min_cos=jnp.minimum(memory.min_cos, cos),
             max_error=jnp.maximum(memory.max_error, error),
             saturated=memory.saturated + at_bound.astype(dtype),
@@ -658,7 +679,7 @@ class Recorder(Policy):
 
 jax.tree_util.register_dataclass(
     Recorder,
-    data_fields=["policy", "target", "w_low", "w_high", "settle_position", "settle_cos"],
+    data_fields=["policy", "reference", "w_low", "w_high", "settle_position", "settle_cos"],
     meta_fields=[],
 )
 
@@ -666,8 +687,22 @@ _VEHICLE_LEAVES = ("mass", "inertia", "k_thrust", "k_torque", "rotor_positions",
 _STATE_LEAVES = ("vel", "quat", "omega")
 
 
+def reference_trajectory(study: Study, dtype: Any = None) -> Any:
+    """The trajectory the study's vehicles fly (see `Study.trajectory`), starting at the
+    origin."""
+    from jaxquad import trajectory as traj
+
+    r = study.radius
+    if study.trajectory == "circle":
+        return traj.circle(r, 0.0, study.duration, (-r, 0.0), dtype=dtype)
+    if study.trajectory == "lemniscate":
+        return traj.lemniscate(r, 0.0, study.duration, (-r, 0.0), dtype=dtype)
+    return traj.hover((0.0, 0.0, 0.0), study.duration, dtype=dtype)
+
+
 def _controller(study: Study, nominal: Params) -> Recorder:
-    policy = make_controller(study.controller, nominal)
+    reference = reference_trajectory(study, nominal.mass.dtype)
+    policy = make_controller(study.controller, nominal, reference)
     if study.controller_rate:
         policy = sample_and_hold(policy, study.controller_rate, nominal.mass.dtype)
     dtype = nominal.mass.dtype
@@ -677,11 +712,15 @@ def _controller(study: Study, nominal: Params) -> Recorder:
     hi = float(nominal.rotor_speed_max) if nominal.terms.saturation else math.inf
     return Recorder(
         policy=policy,
-        target=jnp.zeros(3, dtype),
+        reference=reference,
         w_low=jnp.asarray(lo + tol, dtype),
         w_high=jnp.asarray(hi - tol, dtype),
         settle_position=jnp.asarray(study.settle_position, dtype),
-        settle_cos=jnp.asarray(math.cos(math.radians(study.settle_tilt)), dtype),
+        # Along a trajectory the reference itself banks: settled is within settle_position.
+        settle_cos=jnp.asarray(
+            math.cos(math.radians(study.settle_tilt)) if study.trajectory == "hover" else -1.0,
+            dtype,
+        ),
     )
 
 
@@ -714,13 +753,14 @@ def _flight(study: Study) -> Callable[[dict[str, Array]], dict[str, Array]]:
         finite = jnp.ones(final.pos.shape[:1], bool)
         for leaf in jax.tree.leaves(final):
             finite &= jnp.all(jnp.isfinite(leaf), axis=-1)
-        error = jnp.sqrt(jnp.sum(final.pos**2, axis=-1))
+        end = recorder.reference.position(jnp.asarray(study.duration, dtype))
+        error = jnp.sqrt(jnp.sum((final.pos - end) ** 2, axis=-1))
         cos = _tilt_cos(final.quat / jnp.linalg.norm(final.quat, axis=-1, keepdims=True))
         settled = (error <= recorder.settle_position) & (cos >= recorder.settle_cos)
         out = {
             "finite": finite,
             "final_error": error,
-            "min_z": jnp.minimum(memory.min_z, final.pos[:, 2]),
+            "min_z": jnp.minimum(memory.min_z, final.pos[:, 2] - end[2]),
             "min_cos": jnp.minimum(memory.min_cos, cos),
             "max_error": jnp.maximum(memory.max_error, error),
             "saturated_steps": memory.saturated,

@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -111,6 +112,8 @@ def test_default_study_round_trips_through_toml(tmp_path):
         ("[controller]\nname = 'pid'", "'controller.name'"),
         ("[vehicle]\npreset = 'blimp'", "'vehicle.preset'"),
         ("[vehicle]\npreset = 'seed004'\nmass = -1", "'mass'"),
+        ("[reference]\ntrajectory = 'spiral'", "'reference.trajectory'"),
+        ("[reference]\ntrajectory = 'circle'\n[controller]\nname = 'pd'", "'controller.name'"),
     ],
 )
 def test_bad_study_files_name_the_file_and_key(tmp_path, text, key):
@@ -180,10 +183,11 @@ def test_draws_have_the_study_spread_and_a_valid_start():
 # --------------------------------------------------------------------------- flight statistics
 
 
-def test_flight_statistics_match_the_saved_trajectory(tmp_path):
+@pytest.mark.parametrize("trajectory", ["hover", "circle"])
+def test_flight_statistics_match_the_saved_trajectory(tmp_path, trajectory):
     """The recorder's online statistics equal those computed from every saved state of an
     independent batch_rollout of the same vehicles with the same controller."""
-    study = sweep.load_study(small_study(tmp_path, n=64))
+    study = sweep.load_study(small_study(tmp_path, n=64)).replace(trajectory=trajectory, radius=0.1)
     got = sweep.simulate_vehicles(study)
     s = sweep.sample_vehicles(study)
     nominal = sweep.nominal_vehicle(study)
@@ -196,19 +200,27 @@ def test_flight_statistics_match_the_saved_trajectory(tmp_path):
     )
     policy = sweep._controller(study, nominal).policy
     states = jq.batch_rollout(params, state0, policy, study.dt, steps=study.steps)
-    pos = np.asarray(states.pos, np.float64)
+    t = np.arange(study.steps + 1) * study.dt
+    reference = sweep.reference_trajectory(study, jnp.float32)
+    ref = np.asarray(jax.vmap(reference.position)(jnp.asarray(t, jnp.float32)), np.float64)
+    np.testing.assert_allclose(ref[0], 0.0, atol=1e-6)  # every reference starts at the origin
+    if trajectory == "circle":
+        assert np.ptp(ref[:, 0]) == pytest.approx(0.2, rel=1e-3)  # a lap of diameter 0.2 m
+    pos = np.asarray(states.pos, np.float64) - ref
     q = np.asarray(states.quat, np.float64)
     cos = 1 - 2 * (q[..., 0] ** 2 + q[..., 1] ** 2)
     err = np.linalg.norm(pos, axis=-1)
-    t = np.arange(study.steps + 1) * study.dt
-    settled = (err <= study.settle_position) & (cos >= math.cos(math.radians(study.settle_tilt)))
+    settled = err <= study.settle_position
+    if trajectory == "hover":  # along a trajectory, position only (the reference banks)
+        settled &= cos >= math.cos(math.radians(study.settle_tilt))
     # Settle time: the first sample from which every later one is settled.
     last_bad = np.array(
         [t[np.nonzero(~row)[0].max()] + study.dt if (~row).any() else 0.0 for row in settled]
     )
     recovered = last_bad <= study.duration - study.hold + 1e-9
     np.testing.assert_array_equal(got["recovered"], recovered)
-    assert 0 < recovered.sum() < len(recovered)  # the study is neither trivial nor hopeless
+    if trajectory == "hover":  # neither trivial nor hopeless (a 1 s lap is too short)
+        assert 0 < recovered.sum() < len(recovered)
     np.testing.assert_allclose(got["settle_time"][recovered], last_bad[recovered], atol=1e-6)
     assert np.all(np.isnan(got["settle_time"][~recovered]))
     np.testing.assert_allclose(
@@ -219,7 +231,8 @@ def test_flight_statistics_match_the_saved_trajectory(tmp_path):
     np.testing.assert_allclose(got["final_error"], err[:, -1], rtol=1e-4, atol=1e-6)
     # The trace is the altitude every 1 / trace_rate seconds.
     every = study.trace_every
-    np.testing.assert_allclose(got["altitude"], pos[:, ::every, 2], rtol=1e-5, atol=1e-6)
+    z = np.asarray(states.pos, np.float64)[:, ::every, 2]
+    np.testing.assert_allclose(got["altitude"], z, rtol=1e-5, atol=1e-6)
     assert not got["diverged"].any()
     # Saturation: steps whose command (held by the 500 Hz controller) is at a speed bound.
     assert np.all(got["saturation_time"] >= 0) and got["saturation_time"].max() > 0
