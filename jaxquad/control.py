@@ -376,6 +376,17 @@ class _Tracking(Policy, _Replace):
         integral = memory + dt * (state.pos - ref.pos)
         return jnp.clip(integral, -c.integral_limit, c.integral_limit)
 
+    def _thrust_and_attitude(self, memory: Array, t: Array, state: State):
+        """(c, ref, R, f, R_d): the controller in the state's dtype, the flat outputs at t,
+        the attitude R (3, 3), the collective thrust f = F . R e_z () N and the desired
+        attitude R_d (3, 3) (z axis along F, ZYX yaw of the reference)."""
+        dtype = state.pos.dtype
+        c = _astype(self, dtype)
+        ref = _flat(c.reference, t, dtype)
+        rot = quat_to_matrix(state.quat)
+        force = c._thrust_vector(ref, state, memory.astype(dtype))
+        return c, ref, rot, _dot3(force, rot[:, 2]), _attitude_from_force(force, ref.yaw)
+
     def _thrust_vector(self, ref: FlatOutput, state: State, integral: Array) -> Array:
         """F = m (acc_d + g e_z + sat(-kx e_x - kv e_v - ki I)), world frame, N; sat scales
         the feedback acceleration down to a norm of at most acc_limit."""
@@ -426,13 +437,7 @@ class Cascaded(_Tracking):
     rate_limit: Array
 
     def __call__(self, memory: Array, t: Array, state: State) -> Array:
-        dtype = state.pos.dtype
-        c = _astype(self, dtype)
-        ref = _flat(c.reference, t, dtype)
-        rot = quat_to_matrix(state.quat)
-        force = c._thrust_vector(ref, state, memory.astype(dtype))
-        thrust = _dot3(force, rot[:, 2])
-        rot_d = _attitude_from_force(force, ref.yaw)
+        c, ref, rot, thrust, rot_d = self._thrust_and_attitude(memory, t, state)
         e_att = 2.0 * matrix_to_quat(_tmatmul(rot, rot_d))[:3]  # q^-1 (x) q_d, with qw >= 0
         j, omega = c.params.inertia, state.omega
         p_term = _rate_limited(c.kp_att * e_att, c.kd_att, c.rate_limit)
@@ -485,13 +490,7 @@ class SE3(_Tracking):
     rate_limit: Array
 
     def __call__(self, memory: Array, t: Array, state: State) -> Array:
-        dtype = state.pos.dtype
-        c = _astype(self, dtype)
-        ref = _flat(c.reference, t, dtype)
-        rot = quat_to_matrix(state.quat)
-        force = c._thrust_vector(ref, state, memory.astype(dtype))
-        thrust = _dot3(force, rot[:, 2])
-        rot_d = _attitude_from_force(force, ref.yaw)
+        c, ref, rot, thrust, rot_d = self._thrust_and_attitude(memory, t, state)
         omega = state.omega
         e_r = _vee(_tmatmul(rot_d, rot))  # = vee(R_d^T R - R^T R_d) / 2 (the skew part)
         j = c.params.inertia

@@ -31,6 +31,10 @@ __all__ = [
     "params_from_dict",
     "load_params",
     "params_to_dict",
+    "plain_values",
+    "read_params_file",
+    "read_text",
+    "toml_value",
     "preset",
     "preset_names",
     "preset_source",
@@ -338,15 +342,16 @@ def params_from_dict(
 
 def params_to_dict(params: Params) -> dict[str, Any]:
     """Plain-Python parameter-file mapping of an unbatched `Params` (for TOML/JSON output)."""
+    return plain_values({key: getattr(params, key) for key in _LEAF_NDIM})
+
+
+def plain_values(values: Mapping[str, Any]) -> dict[str, Any]:
+    """Parameter values (arrays) as plain Python numbers and lists, ready for TOML or JSON;
+    rotor directions as integers."""
     out: dict[str, Any] = {}
-    for key in _LEAF_NDIM:
-        arr = np.asarray(getattr(params, key), dtype=np.float64)
-        if key == "rotor_directions":
-            out[key] = [int(v) for v in arr]
-        elif arr.ndim == 0:
-            out[key] = float(arr)
-        else:
-            out[key] = arr.tolist()
+    for key, value in values.items():
+        arr = np.asarray(value, dtype=np.float64)
+        out[key] = [int(v) for v in arr] if key == "rotor_directions" else arr.tolist()
     return out
 
 
@@ -365,12 +370,7 @@ def read_params_file(path: str | Path) -> dict[str, Any]:
     """
     path = Path(path)
     name = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise UserError(f"{name}: no such parameter file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UserError(f"{name}: cannot read parameter file ({exc})") from None
+    text = read_text(path, "parameter file")
     suffix = path.suffix.lower()
     if suffix == ".toml":
         try:
@@ -383,6 +383,16 @@ def read_params_file(path: str | Path) -> dict[str, Any]:
         except json.JSONDecodeError as exc:
             raise UserError(f"{name}: line {exc.lineno}: invalid JSON: {exc.msg}") from None
     raise UserError(f"{name}: parameter file must end in .toml or .json")
+
+
+def read_text(path: Path, kind: str) -> str:
+    """The text of a user's file; `UserError` naming it if it is missing or unreadable."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise UserError(f"{path}: no such {kind}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"{path}: cannot read {kind} ({exc})") from None
 
 
 def _no_duplicate_keys(name: str) -> Any:
@@ -403,13 +413,18 @@ def write_params_toml(params: Params, path: str | Path) -> None:
     """Write an unbatched `Params` as a parameter file that `load_params` reads back."""
     lines = []
     for key, value in params_to_dict(params).items():
-        lines.append(f"{key} = {_toml_value(value)}")
+        lines.append(f"{key} = {toml_value(value)}")
     Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 
-def _toml_value(value: Any) -> str:
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+def toml_value(value: Any) -> str:
+    """A TOML value: numbers (inf as inf), booleans, strings and (nested) lists of them."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
     if isinstance(value, float):
         if math.isinf(value):
             return "inf" if value > 0 else "-inf"

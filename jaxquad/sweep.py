@@ -42,13 +42,16 @@ import numpy as np
 from jaxquad.control import CONTROLLERS, make_controller, sample_and_hold
 from jaxquad.dynamics import hover_state
 from jaxquad.errors import UserError
-from jaxquad.integrate import TABLEAUS, batch_rollout
+from jaxquad.integrate import TABLEAUS, batch_rollout, is_finite
 from jaxquad.io import _atomic_write
 from jaxquad.params import (
     PRESETS,
     Params,
     params_from_dict,
+    plain_values,
     read_params_file,
+    read_text,
+    toml_value,
     validate_dict,
 )
 from jaxquad.policy import Policy
@@ -384,12 +387,7 @@ def _flatten_toml(values: Mapping[str, Any], source: str) -> dict[str, Any]:
 def load_study(path: str | Path) -> Study:
     """Read and validate a study TOML file; errors name the file and key (or line)."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise UserError(f"{path}: no such study file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UserError(f"{path}: cannot read study file ({exc})") from None
+    text = read_text(path, "study file")
     try:
         values = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -401,18 +399,6 @@ def load_study(path: str | Path) -> Study:
     return study_from_dict(flat, source=str(path))
 
 
-def _toml(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return json.dumps(value)
-    if isinstance(value, (list, tuple)):
-        return "[" + ", ".join(_toml(v) for v in value) + "]"
-    if isinstance(value, float):
-        return "inf" if value == math.inf else repr(value)
-    return str(value)
-
-
 def study_to_toml(study: Study) -> str:
     """The study as a TOML file that `load_study` reads back to an equal study.
 
@@ -421,29 +407,18 @@ def study_to_toml(study: Study) -> str:
     """
     vehicle = dict(study.vehicle)
     if "params" in vehicle:
-        vehicle = _plain(_nominal_values(study))
+        vehicle = plain_values(_nominal_values(study))
     lines = ["# jaxquad sweep study", ""]
-    lines += [f"{key} = {_toml(getattr(study, key))}" for key in _TOP]
-    lines += ["", "[vehicle]"] + [f"{k} = {_toml(v)}" for k, v in vehicle.items()]
-    lines += ["", "[controller]", f"name = {_toml(study.controller)}"]
-    lines += [f"rate = {_toml(study.controller_rate)}"]
-    lines += ["", "[spread]", f"distribution = {_toml(study.distribution)}"]
-    lines += [f"{k} = {_toml(study.spread[k])}" for k in SWEPT]
+    lines += [f"{key} = {toml_value(getattr(study, key))}" for key in _TOP]
+    lines += ["", "[vehicle]"] + [f"{k} = {toml_value(v)}" for k, v in vehicle.items()]
+    lines += ["", "[controller]", f"name = {toml_value(study.controller)}"]
+    lines += [f"rate = {toml_value(study.controller_rate)}"]
+    lines += ["", "[spread]", f"distribution = {toml_value(study.distribution)}"]
+    lines += [f"{k} = {toml_value(study.spread[k])}" for k in SWEPT]
     for section in ("initial", "criteria", "reference", "output"):
         lines += ["", f"[{section}]"]
-        lines += [f"{k} = {_toml(getattr(study, k))}" for k in _SECTIONS[section]]
+        lines += [f"{k} = {toml_value(getattr(study, k))}" for k in _SECTIONS[section]]
     return "\n".join(lines) + "\n"
-
-
-def _plain(values: Mapping[str, np.ndarray]) -> dict[str, Any]:
-    """Validated parameter values as plain TOML-ready Python values."""
-    out: dict[str, Any] = {}
-    for key, arr in values.items():
-        if key == "rotor_directions":
-            out[key] = [int(v) for v in arr]
-        else:
-            out[key] = arr.tolist()
-    return out
 
 
 def _fingerprint(study: Study) -> str:
@@ -750,9 +725,7 @@ def _flight(study: Study) -> Callable[[dict[str, Array]], dict[str, Array]]:
             return_memory=True,
         )
         final = jax.tree.map(lambda x: x[:, -1], states) if every else states
-        finite = jnp.ones(final.pos.shape[:1], bool)
-        for leaf in jax.tree.leaves(final):
-            finite &= jnp.all(jnp.isfinite(leaf), axis=-1)
+        finite = is_finite(final)
         end = recorder.reference.position(jnp.asarray(study.duration, dtype))
         error = jnp.sqrt(jnp.sum((final.pos - end) ** 2, axis=-1))
         cos = _tilt_cos(final.quat / jnp.linalg.norm(final.quat, axis=-1, keepdims=True))
