@@ -26,6 +26,7 @@ from jaxquad.state import (
     quat_derivative,
     quat_to_matrix,
     rmatvec,
+    unstack,
 )
 
 __all__ = ["dynamics", "hover_state", "inverse_inertia"]
@@ -73,7 +74,8 @@ def _rigid_body(
         # XLA computes it once for every stage that sees the same command.)
         force, torque = keep((force, torque))
     acc = matvec(rot, force) / params.mass
-    acc = jnp.stack([acc[0], acc[1], acc[2] - params.gravity])
+    ax, ay, az = unstack(acc)
+    acc = jnp.stack([ax, ay, az - params.gravity])
     omega = state.omega
     gyro = cross(omega, matvec(params.inertia, omega))
     omega_dot = matvec(inv_inertia, torque - gyro)

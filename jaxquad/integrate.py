@@ -20,7 +20,13 @@ from jaxquad.dynamics import _wrench_depends_on_state, dynamics_with, inverse_in
 from jaxquad.params import Params, leaf_ndims
 from jaxquad.policy import Policy, as_policy
 from jaxquad.rotors import saturate
-from jaxquad.state import EulerState, State, normalize_quat
+from jaxquad.state import (
+    EulerState,
+    State,
+    normalize_quat,
+    split_components,
+    splitting_components,
+)
 
 __all__ = ["Tableau", "TABLEAUS", "step", "rollout", "batch_rollout", "is_finite", "params_axes"]
 
@@ -95,6 +101,8 @@ def _pack(state: Any) -> Array:
 def _unpack(x: Array, like: Any) -> Any:
     """Inverse of `_pack`: rows of x back into a pytree shaped like `like`."""
     leaves, treedef = jax.tree.flatten(like)
+    if splitting_components():
+        return jax.tree.unflatten(treedef, jax.lax.split(x, [leaf.shape[0] for leaf in leaves]))
     out, start = [], 0
     for leaf in leaves:
         out.append(x[start : start + leaf.shape[0]])
@@ -200,6 +208,28 @@ def step(
     return _rk_step(params, inverse_inertia(params), state, fn, t, dt, tableau)
 
 
+def _differentiated_by_split(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """fn, whose derivatives (forward and reverse mode) are those of fn traced within
+    `jaxquad.state.split_components`.
+
+    The values are the same; the forward code is the one that runs fastest, and the
+    derivative code the one that transposes to few, large kernels. Every traced value fn
+    uses must be one of its arguments (a custom_jvp does not differentiate closed-over
+    values).
+    """
+
+    @jax.custom_jvp
+    def wrapped(*args):
+        return fn(*args)
+
+    @wrapped.defjvp
+    def wrapped_jvp(primals, tangents):
+        with split_components():
+            return jax.jvp(fn, primals, tangents)
+
+    return wrapped
+
+
 def _save_every(save: str | int, steps: int) -> int:
     if save == "all":
         return 1
@@ -234,42 +264,49 @@ def _scan_rollout(
     t0 = jnp.asarray(t0, dtype)
 
     if packed and _packable(state0):
-        like = state0
+        like = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state0)
         to_carry, from_carry = _pack, lambda x: _unpack(x, like)
 
-        def advance(state, fn, t):
+        def advance(params, inv_inertia, state, fn, t, dt):
             per_stage = policy is not None  # an array command is the same at every stage
             return _rk_step_packed(params, inv_inertia, state, like, fn, t, dt, tableau, per_stage)
     else:
         to_carry = from_carry = lambda x: x
 
-        def advance(state, fn, t):
+        def advance(params, inv_inertia, state, fn, t, dt):
             return _rk_step(params, inv_inertia, state, fn, t, dt, tableau)
 
+    # Every value a step uses is an argument (see `_differentiated_by_split`).
     if policy is not None:
         memory0 = policy.init(state0, t0)
         carry0 = (to_carry(state0), memory0)
 
-        def one(carry, k):
+        def step_of(params, inv_inertia, policy, dt, t0, carry, k):
             state, memory = carry
             t = t0 + k.astype(dtype) * dt
             memory = policy.update(memory, t, from_carry(state), dt)
-            state = advance(state, lambda tt, s: policy(memory, tt, s), t)
-            return (state, memory), None
+            state = advance(params, inv_inertia, state, lambda tt, s: policy(memory, tt, s), t, dt)
+            return state, memory
 
         xs = jnp.arange(steps)
     else:
         carry0 = (to_carry(state0), ())
         commands = jnp.asarray(commands, dtype)
 
-        def one(carry, inputs):
+        def step_of(params, inv_inertia, policy, dt, t0, carry, inputs):
             state, memory = carry
             k, command = inputs
             t = t0 + k.astype(dtype) * dt
-            state = advance(state, lambda tt, s: command, t)
-            return (state, memory), None
+            return advance(params, inv_inertia, state, lambda tt, s: command, t, dt), memory
 
         xs = (jnp.arange(steps), commands)
+
+    # Reverse mode stores the state of each step and recomputes the step's intermediate
+    # values (far fewer stored arrays, and the recomputation is cheap beside the transpose).
+    one_step = jax.checkpoint(_differentiated_by_split(step_of))
+
+    def one(carry, inputs):
+        return one_step(params, inv_inertia, policy, dt, t0, carry, inputs), None
 
     def block(carry, xs_block):
         carry, _ = jax.lax.scan(one, carry, xs_block)

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxquad.params import Params
+from jaxquad.state import unstack
 
 __all__ = [
     "saturate",
@@ -60,9 +61,10 @@ def _rotor_sum(x: Array, unrolled: bool) -> Array:
     """
     if not unrolled:
         return jnp.sum(x, axis=0)
-    total = x[0]
-    for i in range(1, x.shape[0]):
-        total = total + x[i]
+    parts = unstack(x)
+    total = parts[0]
+    for part in parts[1:]:
+        total = total + part
     return total
 
 

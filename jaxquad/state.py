@@ -13,7 +13,10 @@ gimbal lock).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import threading
+from collections.abc import Iterator
 from typing import Any
 
 import jax
@@ -89,16 +92,51 @@ for _cls in (State, EulerState):
     )
 
 
+_split = threading.local()
+
+
+@contextlib.contextmanager
+def split_components() -> Iterator[None]:
+    """Within the block, `unstack` takes components apart with one `lax.split`.
+
+    The values are those of indexing. What differs is the derivative code: a split
+    transposes to one concatenate of the components' cotangents, where each indexed
+    component transposes to a zero-padded copy of the whole array, and the copies are summed
+    (on the CPU, most of the reverse pass of a rollout). The forward code of indexing is the
+    faster one, so rollouts trace their steps with indexing and their derivatives within
+    this block (`jaxquad.integrate`).
+    """
+    before = getattr(_split, "on", False)
+    _split.on = True
+    try:
+        yield
+    finally:
+        _split.on = before
+
+
+def splitting_components() -> bool:
+    """Whether `unstack` splits (inside `split_components`)."""
+    return getattr(_split, "on", False)
+
+
+def unstack(a: Array) -> tuple[Array, ...]:
+    """The components a[0], a[1], ... of `a` along its first axis (see `split_components`)."""
+    a = jnp.asarray(a)
+    if a.shape[0] == 1 or not splitting_components():
+        return tuple(a[i] for i in range(a.shape[0]))
+    return tuple(part[0] for part in jax.lax.split(a, (1,) * a.shape[0]))
+
+
 def cross(a: Array, b: Array) -> Array:
     """a x b over the first (component) axis; trailing axes broadcast."""
-    return jnp.stack(
-        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-    )
+    (a0, a1, a2), (b0, b1, b2) = unstack(a), unstack(b)
+    return jnp.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 def _dot3(a: Array, b: Array) -> Array:
     """a . b over the first (component) axis of two 3-vectors, written out (no reduction)."""
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    (a0, a1, a2), (b0, b1, b2) = unstack(a), unstack(b)
+    return a0 * b0 + a1 * b1 + a2 * b2
 
 
 def matvec(m: Array, v: Array) -> Array:
@@ -107,12 +145,14 @@ def matvec(m: Array, v: Array) -> Array:
     Written out element by element so that XLA fuses it with its neighbours instead of
     calling a matrix kernel on (3, 3) blocks.
     """
-    return jnp.stack([m[i, 0] * v[0] + m[i, 1] * v[1] + m[i, 2] * v[2] for i in range(3)])
+    rows, (v0, v1, v2) = [unstack(r) for r in unstack(m)], unstack(v)
+    return jnp.stack([r[0] * v0 + r[1] * v1 + r[2] * v2 for r in rows])
 
 
 def rmatvec(m: Array, v: Array) -> Array:
     """m.T @ v for m (3, 3, ...) and v (3, ...); trailing axes broadcast."""
-    return jnp.stack([m[0, i] * v[0] + m[1, i] * v[1] + m[2, i] * v[2] for i in range(3)])
+    rows, (v0, v1, v2) = [unstack(r) for r in unstack(m)], unstack(v)
+    return jnp.stack([rows[0][i] * v0 + rows[1][i] * v1 + rows[2][i] * v2 for i in range(3)])
 
 
 def _safe_sqrt(x: Array) -> Array:
@@ -135,13 +175,14 @@ def quat_conjugate(q: Array) -> Array:
 
 def normalize_quat(q: Array) -> Array:
     """q / |q| (a quaternion of zero norm is returned unchanged)."""
-    n2 = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])[None]
+    x, y, z, w = unstack(q)
+    n2 = (x * x + y * y + z * z + w * w)[None]
     return q / jnp.where(n2 > 0, jnp.sqrt(jnp.where(n2 > 0, n2, 1.0)), 1.0)
 
 
 def quat_to_matrix(q: Array) -> Array:
     """(3, 3) rotation matrix of a unit (4,) quaternion: v_world = R @ v_body."""
-    x, y, z, w = q[0], q[1], q[2], q[3]
+    x, y, z, w = unstack(q)
     return jnp.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
@@ -276,7 +317,8 @@ def euler_rate_matrix(euler: Array) -> Array:
 
 def quat_derivative(q: Array, omega: Array) -> Array:
     """dq/dt = q (x) (omega, 0) / 2 for body rates omega and a body->world quaternion q."""
-    qv, qw = q[:3], q[3]
+    x, y, z, qw = unstack(q)
+    qv = jnp.stack([x, y, z])
     vec = 0.5 * (qw * omega + cross(qv, omega))
     return jnp.concatenate([vec, (-0.5 * _dot3(qv, omega))[None]])
 
