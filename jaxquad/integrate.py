@@ -15,6 +15,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_derivatives import SymbolicZero
 
 from jaxquad.dynamics import _wrench_depends_on_state, dynamics_with, inverse_inertia
 from jaxquad.params import Params, leaf_ndims
@@ -208,26 +209,49 @@ def step(
     return _rk_step(params, inverse_inertia(params), state, fn, t, dt, tableau)
 
 
-def _differentiated_by_split(fn: Callable[..., Any]) -> Callable[..., Any]:
-    """fn, whose derivatives (forward and reverse mode) are those of fn traced within
-    `jaxquad.state.split_components`.
-
-    The values are the same; the forward code is the one that runs fastest, and the
-    derivative code the one that transposes to few, large kernels. Every traced value fn
-    uses must be one of its arguments (a custom_jvp does not differentiate closed-over
-    values).
+def _with_derivatives_of(
+    fn: Callable[..., Any], derivative: Callable[..., Any]
+) -> Callable[..., Any]:
+    """fn, with the derivatives (forward and reverse mode) of `derivative`, a function of the
+    same values computed another way. Under differentiation the primal values are those of
+    `derivative` (equal to fn's to rounding). Every traced value either uses must be one of
+    the arguments (a custom_jvp does not differentiate closed-over values).
     """
 
     @jax.custom_jvp
     def wrapped(*args):
         return fn(*args)
 
-    @wrapped.defjvp
     def wrapped_jvp(primals, tangents):
-        with split_components():
-            return jax.jvp(fn, primals, tangents)
+        # Differentiate with respect to the perturbed leaves only: zero tangents of the
+        # others (the commands, the initial state, ...) would otherwise be carried through
+        # every step.
+        leaves, tree = jax.tree.flatten(primals)
+        dots = tree.flatten_up_to(tangents)
+        live = [not isinstance(d, SymbolicZero) for d in dots]
 
+        def of_live(*live_leaves):
+            it = iter(live_leaves)
+            full = [next(it) if on else x for x, on in zip(leaves, live, strict=True)]
+            return derivative(*jax.tree.unflatten(tree, full))
+
+        pick = [x for x, on in zip(leaves, live, strict=True) if on]
+        return jax.jvp(of_live, pick, [d for d, on in zip(dots, live, strict=True) if on])
+
+    wrapped.defjvp(wrapped_jvp, symbolic_zeros=True)
     return wrapped
+
+
+def _differentiated_by_split(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """fn, whose derivatives are those of fn traced within `jaxquad.state.split_components`:
+    the same values, with the forward code that runs fastest and derivative code that
+    transposes to few, large kernels."""
+
+    def split(*args):
+        with split_components():
+            return fn(*args)
+
+    return _with_derivatives_of(fn, split)
 
 
 def _save_every(save: str | int, steps: int) -> int:
@@ -514,8 +538,31 @@ def _block_rollout(params, state0, commands, policy, dt, t0, *, method, save, st
     return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), out)
 
 
+# Reverse mode prefers wide blocks (measured on the CPU: N = 4096, 500 steps, blocks of
+# 512 -> 1.3 M/s, 4096 -> 1.6 M/s; N = 16 384: 1.2, 1.5), and storing each step's state
+# costs the same memory whatever the blocks, so derivatives run in blocks of at least this.
+DERIVATIVE_CHUNK = 4096
+
+
 @functools.partial(jax.jit, static_argnames=("method", "save", "steps", "chunk", "memory"))
 def _batch_rollout(params, state0, commands, policy, dt, t0, *, method, save, steps, chunk, memory):
+    run = functools.partial(_blocked_rollout, method=method, save=save, steps=steps, memory=memory)
+    n = jax.tree.leaves(state0)[0].shape[0]
+    derivative_chunk = None if chunk is None else max(chunk, DERIVATIVE_CHUNK)
+    if _block_size(n, chunk) == _block_size(n, derivative_chunk):
+        return run(params, state0, commands, policy, dt, t0, chunk=chunk)
+    forward = functools.partial(run, chunk=chunk)
+    derivative = functools.partial(run, chunk=derivative_chunk)
+    return _with_derivatives_of(forward, derivative)(params, state0, commands, policy, dt, t0)
+
+
+def _block_size(n: int, chunk: int | None) -> int:
+    return n if chunk is None else min(n, chunk)
+
+
+def _blocked_rollout(
+    params, state0, commands, policy, dt, t0, *, method, save, steps, memory, chunk
+):
     run = functools.partial(_block_rollout, method=method, save=save, steps=steps, memory=memory)
     n = jax.tree.leaves(state0)[0].shape[0]
     if chunk is None or n <= chunk:

@@ -349,6 +349,69 @@ def test_gradients_through_a_full_model_match_finite_differences():
     np.testing.assert_allclose(jnp.sum(g_state.omega), fd, rtol=2e-5)
 
 
+def test_batch_gradients_in_blocks_equal_those_of_single_rollouts():
+    """Reverse and forward mode through batch_rollout (whose derivatives run their own blocks
+    and split components) against vmap of rollout, per vehicle, for a policy and commands.
+    (Euler steps: the same code paths as RK4, compiled in a fraction of the time.)"""
+    p = jq.preset("crazyflie").replace(drag=jnp.array([0.01, 0.01, 0.02]))
+    n, steps = 5, 60
+    rng = np.random.default_rng(4)
+    s0 = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), jq.hover_state(p))
+    s0 = s0.replace(omega=jnp.asarray(rng.normal(0.0, 1.0, (n, 3))))
+    commands = jnp.asarray(rng.normal(1790.0, 40.0, (n, steps, 4)))
+    policy = SampleAndHold(jnp.full(4, 1790.0), jnp.asarray(50.0), 5)
+
+    def loss(params, state0, cmd, chunk):
+        out = jq.batch_rollout(
+            params, state0, cmd, 1e-3, method="euler", save="final", steps=steps, chunk=chunk
+        )
+        return jnp.sum(out.pos**2) + jnp.sum(out.omega**2)
+
+    def reference(params, state0, cmd):
+        one = jax.vmap(
+            lambda s, c: jq.rollout(params, s, c, 1e-3, method="euler", steps=steps, save="final"),
+            in_axes=(0, None if cmd is policy else 0),
+        )(state0, cmd)
+        return jnp.sum(one.pos**2) + jnp.sum(one.omega**2)
+
+    for cmd in (commands, policy):
+        want = jax.grad(reference, argnums=(0, 1))(p, s0, cmd)
+        for chunk in (2,):
+            got = jax.grad(loss, argnums=(0, 1))(p, s0, cmd, chunk)
+            jax.tree.map(
+                lambda a, b: np.testing.assert_allclose(
+                    a, b, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(b)))
+                ),
+                got,
+                want,
+            )
+        # Forward mode: the derivative along k_thrust.
+        tangent = jax.tree.map(jnp.zeros_like, p).replace(k_thrust=jnp.asarray(1e-10))
+        _, got = jax.jvp(lambda q, cmd=cmd: loss(q, s0, cmd, 2), (p,), (tangent,))
+        _, want = jax.jvp(lambda q, cmd=cmd: reference(q, s0, cmd), (p,), (tangent,))
+        np.testing.assert_allclose(got, want, rtol=1e-9)
+
+
+def test_unstack_splits_and_indexes_to_the_same_values_and_gradients():
+    from jaxquad.state import quat_to_matrix, split_components, splitting_components
+
+    q = jnp.asarray(np.random.default_rng(0).normal(size=(4, 7)))
+
+    def f(q):
+        return jnp.sum(jnp.sin(quat_to_matrix(q)) * jnp.arange(9.0).reshape(3, 3, 1))
+
+    plain, plain_grad = jax.value_and_grad(f)(q)
+    with split_components():
+        assert splitting_components()
+        split, split_grad = jax.value_and_grad(f)(q)
+        split_jaxpr = str(jax.make_jaxpr(jax.grad(f))(q))
+    assert not splitting_components()
+    assert "split" in split_jaxpr and "pad" not in split_jaxpr
+    assert "pad" in str(jax.make_jaxpr(jax.grad(f))(q))
+    np.testing.assert_array_equal(split, plain)
+    np.testing.assert_allclose(split_grad, plain_grad, rtol=1e-14)
+
+
 def test_gradient_is_finite_from_rest_and_level():
     """Grad-safe norms: no NaN at zero rates, zero velocity and the identity attitude."""
     p = jq.preset("crazyflie")
