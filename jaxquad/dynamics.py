@@ -63,17 +63,30 @@ def _rigid_body(
     keep: Callable[[Any], Any] = _same,
 ) -> tuple[Array, Array, Array]:
     """Acceleration (world), angular acceleration (body) and rotor acceleration."""
-    rot = keep(rot)
+    # Without drag the force is the rotors' thrust along +z_B alone, and R F_B = R[:, 2] F_z
+    # (the same values as the full product, whose other terms are products with zero): the
+    # acceleration alone reads the rotation, three entries of it, and XLA computes them
+    # where they are used. With drag, the whole matrix is shared by several terms.
+    thrust_only = not (params.terms.drag or params.terms.rotor_drag)
+    if not thrust_only:
+        rot = keep(rot)
     v_body = rmatvec(rot, state.vel)
-    if params.terms.drag or params.terms.rotor_drag:
+    if not thrust_only:
         v_body = keep(v_body)
     w = effective_rotor_speed(params, state.rotor_speed, command)
     force, torque = body_wrench(params, w, v_body, state.omega, keep)
-    if _wrench_depends_on_state(params.terms):
-        # The wrench depends on the state. (Otherwise it depends on the command alone, and
-        # XLA computes it once for every stage that sees the same command.)
+    if thrust_only:
+        force = unstack(force)[2]
+    if _wrench_depends_on_state(params.terms) and not thrust_only:
+        # The wrench depends on the state and several terms share it. (Otherwise it depends
+        # on the command alone, and XLA computes it once for every stage that sees the same
+        # command; or it is thrust alone, which XLA fuses where it is used: measured faster,
+        # 55 kernels per RK4 step against 58 with the barrier, seed004 with motor lag.)
         force, torque = keep((force, torque))
-    acc = matvec(rot, force) / params.mass
+    if thrust_only:
+        acc = jnp.stack([unstack(row)[2] * force for row in unstack(rot)]) / params.mass
+    else:
+        acc = matvec(rot, force) / params.mass
     ax, ay, az = unstack(acc)
     acc = jnp.stack([ax, ay, az - params.gravity])
     omega = state.omega

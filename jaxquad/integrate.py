@@ -413,7 +413,10 @@ def params_axes(params: Params) -> Params:
     return Params(**axes, terms=params.terms)
 
 
-DEFAULT_CHUNK = 512
+# Forward blocks: measured on the CPU (seed004 with motor lag, RK4 float32, interleaved in one
+# process), blocks of 256 against 512: N = 1000 16.4-16.7 against 15.3-16.4 M/s, N = 2000
+# 14.6-16.1 against 14.2-14.7, N = 100 000 14.5 against 13.3.
+DEFAULT_CHUNK = 256
 
 
 def batch_rollout(
@@ -441,7 +444,10 @@ def batch_rollout(
     row of vehicles), and batches larger than `chunk` vehicles run block after block so that
     each block stays in cache (None: one block). Results do not depend on `chunk` beyond
     rounding (the compiled code differs with the block's size; to reproduce results to the
-    last bit, keep the block size).
+    last bit, keep the block size). Derivatives (reverse and forward mode) run in blocks of
+    at least `DERIVATIVE_CHUNK` vehicles, which reverse mode prefers, with the steps
+    recomputed from the stored state of each step; under differentiation the primal values
+    are those of the derivative blocks (equal to the forward blocks' to rounding).
 
     With return_memory, returns ``(states, memory)``: the policy's memory after the last step,
     each leaf with the batch axis first (a policy can accumulate per-vehicle statistics of
