@@ -104,10 +104,11 @@ def dynamics_with(
 ) -> State | EulerState:
     """`dynamics` with the inverse inertia supplied (computed once outside a rollout).
 
-    `keep` is applied to the rotation matrix and to the body wrench, intermediate values
-    that several components of the derivative share: `batch_rollout` passes
-    `jax.lax.optimization_barrier`, so that XLA computes each once per stage instead of
-    fusing a copy into every component that uses it. Values are unchanged.
+    `keep` is applied to intermediate values that several components of the derivative
+    share (with drag: the rotation matrix, the body velocity and the body wrench):
+    `batch_rollout` passes `jax.lax.optimization_barrier`, so that XLA computes each once
+    per stage instead of fusing a copy into every component that uses it. Values are
+    unchanged.
     """
     if isinstance(state, EulerState):
         rot = euler_to_matrix(state.euler)

@@ -135,11 +135,12 @@ def _rk_step_packed(
 
     The same arithmetic as `_rk_step`, in the same order. XLA on the CPU runs the fused
     kernels of the scan body one after another, and left to itself fuses a copy of a shared
-    value (a stage state, the command, the rotation matrix, the wrench) into every kernel
-    that reads it, recomputing it once per state component. Optimization barriers around
-    those values have each computed once per stage; the packed state makes each stage's
-    state and derivative one array, updated by one kernel. per_stage: whether command_fn
-    computes the command at each stage (a policy; an array command is one value per step).
+    value (a stage state, the command, with drag the rotation matrix and the wrench) into
+    every kernel that reads it, recomputing it once per state component. Optimization
+    barriers around those values have each computed once per stage; the packed state makes
+    each stage's state and derivative one array, updated by one kernel. per_stage: whether
+    command_fn computes the command at each stage (a policy; an array command is one value
+    per step). Derivatives of rollouts are traced through `_differentiated_by_split`.
     """
     derivs: list[Array] = []
     command = None
