@@ -19,7 +19,7 @@ from jax.custom_derivatives import SymbolicZero
 
 from jaxquad.dynamics import _wrench_depends_on_state, dynamics_with, inverse_inertia
 from jaxquad.params import Params, leaf_ndims
-from jaxquad.policy import Policy, as_policy
+from jaxquad.policy import FunctionPolicy, Policy, as_policy
 from jaxquad.rotors import saturate
 from jaxquad.state import (
     EulerState,
@@ -243,6 +243,17 @@ def _with_derivatives_of(
     return wrapped
 
 
+def _holds_user_code(policy: Policy | None) -> bool:
+    """Whether a policy is, or holds, a plain function or a policy class from outside
+    jaxquad (code that may close over traced values instead of holding them as leaves)."""
+    if policy is None:
+        return False
+    if isinstance(policy, FunctionPolicy) or not type(policy).__module__.startswith("jaxquad."):
+        return True
+    inner = jax.tree.leaves(policy, is_leaf=lambda x: x is not policy and isinstance(x, Policy))
+    return any(_holds_user_code(x) for x in inner if isinstance(x, Policy))
+
+
 def _differentiated_by_split(fn: Callable[..., Any]) -> Callable[..., Any]:
     """fn, whose derivatives are those of fn traced within `jaxquad.state.split_components`:
     the same values, with the forward code that runs fastest and derivative code that
@@ -326,9 +337,19 @@ def _scan_rollout(
 
         xs = (jnp.arange(steps), commands)
 
+    step = _differentiated_by_split(step_of)
+    if _holds_user_code(policy):
+        # A user's function may close over values being differentiated, which a custom
+        # derivative rule cannot see: then differentiate the plain step.
+        first = jax.tree.map(lambda x: x[0], xs)
+        _, hoisted = jax.closure_convert(
+            step_of, params, inv_inertia, policy, dt, t0, carry0, first
+        )
+        if hoisted:
+            step = step_of
     # Reverse mode stores the state of each step and recomputes the step's intermediate
     # values (far fewer stored arrays, and the recomputation is cheap beside the transpose).
-    one_step = jax.checkpoint(_differentiated_by_split(step_of))
+    one_step = jax.checkpoint(step)
 
     def one(carry, inputs):
         return one_step(params, inv_inertia, policy, dt, t0, carry, inputs), None
@@ -556,7 +577,8 @@ def _batch_rollout(params, state0, commands, policy, dt, t0, *, method, save, st
     run = functools.partial(_blocked_rollout, method=method, save=save, steps=steps, memory=memory)
     n = jax.tree.leaves(state0)[0].shape[0]
     derivative_chunk = None if chunk is None else max(chunk, DERIVATIVE_CHUNK)
-    if _block_size(n, chunk) == _block_size(n, derivative_chunk):
+    same = _block_size(n, chunk) == _block_size(n, derivative_chunk)
+    if same or _holds_user_code(policy):  # (see _scan_rollout)
         return run(params, state0, commands, policy, dt, t0, chunk=chunk)
     forward = functools.partial(run, chunk=chunk)
     derivative = functools.partial(run, chunk=derivative_chunk)

@@ -392,6 +392,27 @@ def test_batch_gradients_in_blocks_equal_those_of_single_rollouts():
         np.testing.assert_allclose(got, want, rtol=1e-9)
 
 
+def test_gradient_with_respect_to_a_value_a_command_function_closes_over():
+    """A plain function closing over the value being differentiated (no custom derivative
+    rule can see it: rollouts then differentiate the plain step), single and batched."""
+    p = jq.preset("crazyflie")
+    s0 = jq.hover_state(p)
+    pattern = jnp.array([1.0, -1.0, 1.0, -1.0])
+    batch = jax.tree.map(lambda x: jnp.broadcast_to(x, (3,) + x.shape), s0)
+
+    def loss(theta):
+        def fn(t, s):
+            return s0.rotor_speed + theta * pattern
+
+        one = jq.rollout(p, s0, fn, 1e-3, method="euler", steps=40, save="final")
+        many = jq.batch_rollout(p, batch, fn, 1e-3, method="euler", steps=40, save="final", chunk=2)
+        return jnp.sum(one.omega**2) + one.pos[2] + jnp.sum(many.omega**2)
+
+    h = 1e-3
+    fd = (loss(0.5 + h) - loss(0.5 - h)) / (2 * h)
+    np.testing.assert_allclose(jax.grad(loss)(0.5), fd, rtol=1e-6)
+
+
 def test_unstack_splits_and_indexes_to_the_same_values_and_gradients():
     from jaxquad.state import quat_to_matrix, split_components, splitting_components
 
