@@ -45,8 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.dynamics import dynamics, hover_state
-from jaxquad.flatness import _frame as body_frame
-from jaxquad.flatness import inverse_dynamics
+from jaxquad.flatness import body_frame, inverse_dynamics
 from jaxquad.params import Params, Terms
 from jaxquad.policy import Policy
 from jaxquad.rotors import allocation_matrix, hover_speed

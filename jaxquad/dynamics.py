@@ -48,7 +48,7 @@ def _same(x: Any) -> Any:
     return x
 
 
-def _wrench_depends_on_state(terms: Terms) -> bool:
+def wrench_depends_on_state(terms: Terms) -> bool:
     """Whether the body wrench depends on the state (lagged rotor speeds, drag, gyroscopic
     torque) and not on the command alone."""
     return terms.motor_lag or terms.drag or terms.rotor_drag or terms.gyroscopic
@@ -77,7 +77,7 @@ def _rigid_body(
     force, torque = body_wrench(params, w, v_body, state.omega, keep)
     if thrust_only:
         force = unstack(force)[2]
-    if _wrench_depends_on_state(params.terms) and not thrust_only:
+    if wrench_depends_on_state(params.terms) and not thrust_only:
         # The wrench depends on the state and several terms share it. (Otherwise it depends
         # on the command alone, and XLA computes it once for every stage that sees the same
         # command; or it is thrust alone, which XLA fuses where it is used: measured faster,

@@ -125,7 +125,7 @@ def _safe_norm(v: Array) -> Array:
     return jnp.sqrt(jnp.where(n2 > 0, n2, 1.0))
 
 
-def _frame(thrust_vector: Array, yaw: Array) -> tuple[Array, Array]:
+def body_frame(thrust_vector: Array, yaw: Array) -> tuple[Array, Array]:
     """(R, T): the body frame whose z axis is along the thrust vector and whose x axis lies in
     the vertical plane of heading `yaw`; T the vector's length."""
     thrust = _safe_norm(thrust_vector)
@@ -144,7 +144,7 @@ def _attitude(params: Params, vel: Array, acc: Array, yaw: Array) -> tuple[Array
     zeros = jnp.zeros_like(params.gravity)
     f_world = params.mass * (acc + jnp.stack([zeros, zeros, params.gravity]))
     if not params.terms.drag:
-        return _frame(f_world, yaw)
+        return body_frame(f_world, yaw)
     # With D = diag(dx, dy, dz), d = (dx + dy) / 2, e = (dx - dy) / 2:
     #   R D R^T v = d v + (dz - d) z_B (z_B . v) + e (x_B (x_B . v) - y_B (y_B . v)),
     # so T z_B = f + d v + e (...) + (dz - d) (z_B . v) z_B: z_B is along f + d v + e (...)
@@ -157,9 +157,9 @@ def _attitude(params: Params, vel: Array, acc: Array, yaw: Array) -> tuple[Array
 
     def step(_, rot):
         x_b, y_b = rot[:, 0], rot[:, 1]
-        return _frame(base + e * (x_b * (x_b @ vel) - y_b * (y_b @ vel)), yaw)[0]
+        return body_frame(base + e * (x_b * (x_b @ vel) - y_b * (y_b @ vel)), yaw)[0]
 
-    rot = jax.lax.fori_loop(0, _DRAG_ITERATIONS, step, _frame(base, yaw)[0])
+    rot = jax.lax.fori_loop(0, _DRAG_ITERATIONS, step, body_frame(base, yaw)[0])
     x_b, y_b, z_b = rot[:, 0], rot[:, 1], rot[:, 2]
     thrust = _safe_norm(base + e * (x_b * (x_b @ vel) - y_b * (y_b @ vel)))
     return rot, thrust + (dz - d) * (z_b @ vel)

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.custom_derivatives import SymbolicZero
 
-from jaxquad.dynamics import _wrench_depends_on_state, dynamics_with, inverse_inertia
+from jaxquad.dynamics import dynamics_with, inverse_inertia, wrench_depends_on_state
 from jaxquad.params import Params, leaf_ndims
 from jaxquad.policy import FunctionPolicy, Policy, as_policy
 from jaxquad.rotors import saturate
@@ -561,7 +561,7 @@ def _block_rollout(params, state0, commands, policy, dt, t0, *, method, save, st
         # A command array with a wrench of the command alone: the wrench is the same at
         # every stage of a step and the plain step computes it once; otherwise the packed
         # step (measured faster in both cases).
-        packed=policy is not None or _wrench_depends_on_state(params.terms),
+        packed=policy is not None or wrench_depends_on_state(params.terms),
     )
     return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), out)
 
