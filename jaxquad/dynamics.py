@@ -63,30 +63,21 @@ def _rigid_body(
     keep: Callable[[Any], Any] = _same,
 ) -> tuple[Array, Array, Array]:
     """Acceleration (world), angular acceleration (body) and rotor acceleration."""
-    # Without drag the force is the rotors' thrust along +z_B alone, and R F_B = R[:, 2] F_z
-    # (the same values as the full product, whose other terms are products with zero): the
-    # acceleration alone reads the rotation, three entries of it, and XLA computes them
-    # where they are used. With drag, the whole matrix is shared by several terms.
-    thrust_only = not (params.terms.drag or params.terms.rotor_drag)
-    if not thrust_only:
-        rot = keep(rot)
-    v_body = rmatvec(rot, state.vel)
-    if not thrust_only:
-        v_body = keep(v_body)
     w = effective_rotor_speed(params, state.rotor_speed, command)
-    force, torque = body_wrench(params, w, v_body, state.omega, keep)
-    if thrust_only:
-        force = unstack(force)[2]
-    if wrench_depends_on_state(params.terms) and not thrust_only:
-        # The wrench depends on the state and several terms share it. (Otherwise it depends
-        # on the command alone, and XLA computes it once for every stage that sees the same
-        # command; or it is thrust alone, which XLA fuses where it is used: measured faster,
-        # 55 kernels per RK4 step against 58 with the barrier, seed004 with motor lag.)
-        force, torque = keep((force, torque))
-    if thrust_only:
-        acc = jnp.stack([unstack(row)[2] * force for row in unstack(rot)]) / params.mass
-    else:
+    if params.terms.drag or params.terms.rotor_drag:
+        # The rotation, the body velocity and the wrench are each shared by several terms.
+        rot = keep(rot)
+        v_body = keep(rmatvec(rot, state.vel))
+        force, torque = keep(body_wrench(params, w, v_body, state.omega, keep))
         acc = matvec(rot, force) / params.mass
+    else:
+        # Thrust along +z_B alone: R F_B = R[:, 2] F_z, the same values as the full product
+        # (whose other terms are products with zero). No barriers: XLA computes the three
+        # entries of R and the thrust where they are used (measured faster: 55 kernels per
+        # RK4 step against 63, seed004 with motor lag). v_body is unused without drag.
+        force, torque = body_wrench(params, w, rmatvec(rot, state.vel), state.omega, keep)
+        fz = unstack(force)[2]
+        acc = jnp.stack([unstack(row)[2] * fz for row in unstack(rot)]) / params.mass
     ax, ay, az = unstack(acc)
     acc = jnp.stack([ax, ay, az - params.gravity])
     omega = state.omega
