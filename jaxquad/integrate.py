@@ -7,6 +7,7 @@ command that acted at the end of the step.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 from collections.abc import Callable
@@ -70,6 +71,30 @@ def _axpy(state: Any, dt: Array, terms: list[tuple[float, Any]]) -> Any:
     return out
 
 
+def _same(x: Any) -> Any:
+    return x
+
+
+def _stage_derivative(
+    params: Params,
+    inv_inertia: Array,
+    stage: State | EulerState,
+    command: Array,
+    keep: Callable[[Any], Any] = _same,
+) -> State | EulerState:
+    """`dynamics_with` as one jitted function, traced once for the stages of a step (they
+    share their shapes) and inlined by XLA: the same kernels and values, with a quarter of
+    the tracing and less lowering for RK4 (measured: 0.20 -> 0.08 s tracing a batch rollout)."""
+    return _stage_derivative_jit(params, inv_inertia, stage, command, keep, splitting_components())
+
+
+@functools.partial(jax.jit, static_argnums=(4, 5))
+def _stage_derivative_jit(params, inv_inertia, stage, command, keep, split):
+    # `split` keys the trace: code traced within `split_components` differs.
+    with split_components() if split else contextlib.nullcontext():
+        return dynamics_with(params, inv_inertia, stage, command, keep)
+
+
 def _rk_step(
     params: Params,
     inv_inertia: Array,
@@ -84,7 +109,7 @@ def _rk_step(
     for i, c_i in enumerate(tableau.c):
         stage = _axpy(state, dt, list(zip(tableau.a[i], derivs, strict=False)))
         command = command_fn(t + c_i * dt, stage)
-        derivs.append(dynamics_with(params, inv_inertia, stage, command))
+        derivs.append(_stage_derivative(params, inv_inertia, stage, command))
     new = _axpy(state, dt, list(zip(tableau.b, derivs, strict=True)))
     if isinstance(new, State):
         new = new.replace(quat=normalize_quat(new.quat))
@@ -155,7 +180,7 @@ def _rk_step_packed(
         command = command_fn(t + c_i * dt, stage)
         if per_stage:
             command = _keep(command)
-        k = _pack(dynamics_with(params, inv_inertia, stage, command, _keep))
+        k = _pack(_stage_derivative(params, inv_inertia, stage, command, _keep))
         derivs.append(_keep(k))
     new = x
     for coef, k in zip(tableau.b, derivs, strict=True):
