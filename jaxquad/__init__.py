@@ -10,7 +10,15 @@ The vehicle model comes first in every call::
 
 from jaxquad.dynamics import dynamics, hover_state, inverse_inertia
 from jaxquad.errors import UserError
-from jaxquad.integrate import TABLEAUS, Tableau, batch_rollout, is_finite, rollout, step
+from jaxquad.integrate import (
+    COMPILER_OPTIONS,
+    TABLEAUS,
+    Tableau,
+    batch_rollout,
+    is_finite,
+    rollout,
+    step,
+)
 from jaxquad.params import (
     Params,
     Terms,
@@ -47,6 +55,7 @@ from jaxquad.state import (
 __version__ = "0.1.0"
 
 __all__ = [
+    "COMPILER_OPTIONS",
     "EulerState",
     "FunctionPolicy",
     "Params",

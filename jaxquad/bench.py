@@ -1,8 +1,12 @@
 """Throughput benchmarks of `batch_rollout`, and the baselines it is measured against.
 
 What is timed is what users run: `jax.jit(batch_rollout)` on N vehicles for T steps, final
-state only, compiled apart (`lower().compile()`), then called `repeats` times with
-`block_until_ready`; the median is reported as vehicle-steps per second (N T / seconds).
+state only, compiled apart (`lower().compile()`, from empty caches, with
+`jaxquad.COMPILER_OPTIONS`; the compile time with XLA's default options is recorded too),
+then called `repeats` times with `block_until_ready`; the median is reported as
+vehicle-steps per second (N T / seconds). The JAX baselines compile as written and shipped
+(XLA's default options); their speed with jaxquad's options is recorded beside it, and
+jaxquad's with XLA's defaults.
 The baselines are measured in the same run, on the same vehicle, initial states and
 commands:
 
@@ -49,7 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.dynamics import hover_state
-from jaxquad.integrate import DEFAULT_CHUNK, TABLEAUS, Tableau, batch_rollout
+from jaxquad.integrate import COMPILER_OPTIONS, DEFAULT_CHUNK, TABLEAUS, Tableau, batch_rollout
 from jaxquad.params import PRESETS, Params, Terms, params_from_dict
 from jaxquad.rotors import hover_speed
 from jaxquad.state import State
@@ -454,14 +458,30 @@ def _scan_body_fusions(hlo: str, steps: int) -> int | None:
     return None if block is None else block.group(0).count(" fusion(")
 
 
-def _compile(fn, *args):
+def _compile(fn, *args, options=None):
+    """`jax.jit(fn).lower(*args).compile()` from empty caches (a first compile), with
+    `options` (None: XLA's defaults); the compiled program and the seconds it took."""
+    jax.clear_caches()
     start = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
+    compiled = jax.jit(fn, compiler_options=options).lower(*args).compile()
     return compiled, time.perf_counter() - start
 
 
-def _measure_jit(impl, fn, args, repeats, method, dtype, n, steps, budget_s=BUDGET_S):
-    compiled, compile_s = _compile(fn, *args)
+def _measure_jit(
+    impl,
+    fn,
+    args,
+    repeats,
+    method,
+    dtype,
+    n,
+    steps,
+    budget_s=BUDGET_S,
+    *,
+    options=None,
+):
+    """Compile (with XLA compiler `options`; None: XLA's defaults), warm up, time."""
+    compiled, compile_s = _compile(fn, *args, options=options)
     out = jax.block_until_ready(compiled(*args))  # warm-up
     times = _median_time(lambda: jax.block_until_ready(compiled(*args)), repeats, budget_s)
     mem = _memory_bytes(compiled)
@@ -481,6 +501,12 @@ def _measure_jit(impl, fn, args, repeats, method, dtype, n, steps, budget_s=BUDG
         scan_body_fusions=fusions,
     )
     return row, out
+
+
+def _also(row: dict, key: str, other: dict) -> None:
+    """Record under row[key] the compile time and speed of `other`: the same program,
+    compiled with other XLA options."""
+    row[key] = {k: other[k] for k in ("compile_s", "vehicle_steps_per_s")}
 
 
 # --------------------------------------------------------------------------- baselines
@@ -754,7 +780,10 @@ def run_bench(opts: BenchOptions, log: Callable[[str], None] = _log) -> dict:
                         dtype,
                         n,
                         opts.steps,
+                        options=COMPILER_OPTIONS,
                     )
+                    args = ("jaxquad", fwd, (state0, commands), opts.repeats)
+                    _also(row, "xla_defaults", _measure_jit(*args, method, dtype, n, opts.steps)[0])
                     results.append(row)
                     _run_baselines(
                         opts,
@@ -853,7 +882,7 @@ def _run_baselines(
                 _row("numpy", method, dtype, n, opts.steps, times, **_state_diff(out[0], final))
             )
         elif name == "jax":
-            row, out_jax = _measure_jit(
+            args = (
                 "jax",
                 _jax_batch_last(params, opts.dt, method),
                 (state0, commands),
@@ -864,6 +893,8 @@ def _run_baselines(
                 opts.steps,
                 BASELINE_BUDGET_S,
             )
+            row, out_jax = _measure_jit(*args)  # as written: XLA's default options
+            _also(row, "jaxquad_options", _measure_jit(*args, options=COMPILER_OPTIONS)[0])
             row.update(_state_diff(out_jax, final))
             results.append(row)
         elif name == "scipy":
@@ -909,11 +940,19 @@ def _crazyflow_forward(opts, params, method, dtype, n, state0, cmd_np, checks, r
     sim.rotor_vel_control(jnp.asarray(held[:, None, :] * rpm, sim.data.states.pos.dtype))
     data = sim.data
     step = sim._step
+    # As shipped (crazyflow's own jit, XLA's default options), and with jaxquad's.
+    jax.clear_caches()
     start = time.perf_counter()
     compiled = step.lower(data, n_steps=opts.steps).compile()
     compile_s = time.perf_counter() - start
     out = jax.block_until_ready(compiled(data))
     times = _median_time(lambda: jax.block_until_ready(compiled(data)), repeats, BASELINE_BUDGET_S)
+    jax.clear_caches()
+    start = time.perf_counter()
+    same = step.lower(data, n_steps=opts.steps).compile(compiler_options=COMPILER_OPTIONS)
+    same_compile_s = time.perf_counter() - start
+    jax.block_until_ready(same(data))
+    same_times = _median_time(lambda: jax.block_until_ready(same(data)), repeats, BASELINE_BUDGET_S)
     # Same model, same held command: the NumPy baseline on a few of the vehicles.
     k = min(n, 16)
     sub_state = jax.tree.map(lambda x: np.asarray(x)[:k], state0)
@@ -939,6 +978,10 @@ def _crazyflow_forward(opts, params, method, dtype, n, state0, cmd_np, checks, r
         times,
         compile_s=compile_s,
         command="held over the rollout",
+        jaxquad_options={
+            "compile_s": same_compile_s,
+            "vehicle_steps_per_s": n * opts.steps / statistics.median(same_times),
+        },
         **diff,
     )
 
@@ -956,7 +999,15 @@ def _measure_grads(opts, baselines, params, method, dtype, log) -> list[dict]:
 
     grad = jax.value_and_grad(loss)
     row, _ = _measure_jit(
-        "jaxquad", grad, (params, state0, commands), opts.repeats, method, dtype, n, steps
+        "jaxquad",
+        grad,
+        (params, state0, commands),
+        opts.repeats,
+        method,
+        dtype,
+        n,
+        steps,
+        options=COMPILER_OPTIONS,
     )
     rows = [row]
     if "crazyflow" in baselines:
@@ -972,7 +1023,7 @@ def _measure_grads(opts, baselines, params, method, dtype, log) -> list[dict]:
             return jnp.mean(jnp.sum(out.states.pos**2, -1) + jnp.sum(out.states.ang_vel**2, -1))
 
         try:
-            cf_row, (value, g) = _measure_jit(
+            cf_args = (
                 "crazyflow",
                 jax.value_and_grad(cf_loss),
                 (data.params, data),
@@ -982,6 +1033,9 @@ def _measure_grads(opts, baselines, params, method, dtype, log) -> list[dict]:
                 n,
                 steps,
             )
+            # As crazyflow's users compile it (XLA's defaults), and with jaxquad's options.
+            cf_row, (value, g) = _measure_jit(*cf_args)
+            _also(cf_row, "jaxquad_options", _measure_jit(*cf_args, options=COMPILER_OPTIONS)[0])
             finite = all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree.leaves(g))
             cf_row["finite_gradient"] = finite
             rows.append(cf_row)
@@ -1058,14 +1112,30 @@ def _devices_child() -> int:
             commands = jnp.asarray(_commands(params, n, opts.steps, opts.seed), dtype)
             state0 = _initial_state(params, n)
             one, out1 = _measure_jit(
-                "jaxquad", fwd, (state0, commands), opts.repeats, method, dtype, n, opts.steps
+                "jaxquad",
+                fwd,
+                (state0, commands),
+                opts.repeats,
+                method,
+                dtype,
+                n,
+                opts.steps,
+                options=COMPILER_OPTIONS,
             )
             one["devices"] = 1
             place = NamedSharding(mesh, spec)
             s_sh = jax.device_put(state0, place)
             c_sh = jax.device_put(commands, place)
             many, out2 = _measure_jit(
-                "jaxquad", sharded, (s_sh, c_sh), opts.repeats, method, dtype, n, opts.steps
+                "jaxquad",
+                sharded,
+                (s_sh, c_sh),
+                opts.repeats,
+                method,
+                dtype,
+                n,
+                opts.steps,
+                options=COMPILER_OPTIONS,
             )
             many["devices"] = count
             many["speedup"] = one["median_s"] / many["median_s"]
@@ -1134,7 +1204,8 @@ def format_table(res: dict) -> str:
         f"{res['load_average_after'][0]:.2f} after",
         f"M vehicle-steps/s, median of {opts['repeats']} runs (baselines: of at most "
         f"{BASELINE_MAX_REPEATS}); (x) = jaxquad's speed-up over that baseline",
-        "compile s: jit(...).lower().compile(); B/vehicle: XLA's memory_analysis() (arguments "
+        "compile s: jit(..., compiler_options=jaxquad.COMPILER_OPTIONS).lower().compile() "
+        "(XLA's defaults in brackets); B/vehicle: XLA's memory_analysis() (arguments "
         "+ outputs + temporaries) / N; fusions: kernels per step in the compiled scan body",
     ]
     impls = [
@@ -1144,7 +1215,7 @@ def format_table(res: dict) -> str:
     ]
     for method in opts["methods"]:
         for dtype in opts["dtypes"]:
-            head = f"{'N':>7} {'compile s':>9} {'B/vehicle':>9} {'fusions':>7} {'jaxquad':>8}"
+            head = f"{'N':>7} {'compile s':>16} {'B/vehicle':>9} {'fusions':>7} {'jaxquad':>8}"
             for b in impls:
                 head += f" {LABELS[b]:>19}"
             head += f" {'max |dpos| NumPy':>17}"
@@ -1154,8 +1225,12 @@ def format_table(res: dict) -> str:
                 if jq is None:
                     continue
                 mem = jq.get("memory_bytes_per_vehicle")
+                default = jq.get("xla_defaults", {}).get("compile_s")
+                compile_cell = f"{jq['compile_s']:.2f}" + (
+                    "" if default is None else f" ({default:.2f})"
+                )
                 line = (
-                    f"{n:>7} {jq['compile_s']:>9.2f} "
+                    f"{n:>7} {compile_cell:>16} "
                     f"{'-' if mem is None else f'{mem:.0f}':>9} "
                     f"{jq.get('scan_body_fusions') or '-':>7} "
                     f"{_fmt_rate(jq['vehicle_steps_per_s']):>8}"
@@ -1179,6 +1254,23 @@ def format_table(res: dict) -> str:
             "crazyflow: its fastest path, Sim._step(n_steps=T), the command held "
             "over the T steps (jaxquad reads a new command every step)"
         )
+    if any(r["impl"] in ("jax", "crazyflow") for r in rows):
+        notes.append(
+            "jaxquad compiles with jaxquad.COMPILER_OPTIONS, the JAX baselines as written and "
+            "shipped (XLA's default options)"
+        )
+    for impl, what in (("jax", "forward"), ("crazyflow", "forward"), ("crazyflow", "gradient")):
+        same = [
+            f"{r['method']} {r['dtype']} N={r['n']} "
+            f"{_fmt_rate(r['jaxquad_options']['vehicle_steps_per_s'])}"
+            for r in (rows if what == "forward" else res["grad"] or [])
+            if r["impl"] == impl and "jaxquad_options" in r
+        ]
+        if same:
+            notes.append(
+                f"{LABELS[impl]} {what} compiled with jaxquad.COMPILER_OPTIONS, M vehicle-steps/s: "
+                + ", ".join(same)
+            )
     if any(r["impl"] == "rotorpy" for r in rows):
         steps = {r["steps"] for r in rows if r["impl"] == "rotorpy"}
         notes.append(

@@ -42,7 +42,7 @@ import numpy as np
 from jaxquad.control import CONTROLLERS, make_controller, sample_and_hold
 from jaxquad.dynamics import hover_state
 from jaxquad.errors import UserError
-from jaxquad.integrate import TABLEAUS, batch_rollout, is_finite
+from jaxquad.integrate import COMPILER_OPTIONS, TABLEAUS, batch_rollout, is_finite
 from jaxquad.io import _atomic_write
 from jaxquad.params import (
     PRESETS,
@@ -770,7 +770,7 @@ class _Engine:
         self.block = _block_size(study.n)
         self.per_call = self.block * len(devices)
         self.shardings = [SingleDeviceSharding(d) for d in devices]
-        self.fn = jax.jit(_flight(study))
+        self.fn = jax.jit(_flight(study), compiler_options=COMPILER_OPTIONS)
         self.compiled: list[Any] | None = None
         self.compile_s = 0.0
 

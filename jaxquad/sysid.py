@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.errors import UserError
-from jaxquad.integrate import step
+from jaxquad.integrate import COMPILER_OPTIONS, step
 from jaxquad.logs import ROTOR_UNITS, FlightLog, read_log
 from jaxquad.params import Params, params_to_dict, write_params_toml
 from jaxquad.rotors import body_wrench, effective_rotor_speed, hover_speed
@@ -855,7 +855,11 @@ def _linearize_impl(base, ref, scale, windows, u, z_all, *, names, log, substeps
 
 
 # One compiled function per problem shape, shared by every fit of that shape.
-_linearize = jax.jit(_linearize_impl, static_argnames=("names", "log", "substeps"))
+_linearize = jax.jit(
+    _linearize_impl,
+    static_argnames=("names", "log", "substeps"),
+    compiler_options=COMPILER_OPTIONS,  # called at the top level only (from NumPy code)
+)
 
 
 @dataclasses.dataclass(frozen=True)

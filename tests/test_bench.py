@@ -69,6 +69,9 @@ def test_quick_writes_the_measurements(quick):
         assert row["vehicle_steps_per_s"] == pytest.approx(n * opts.steps / row["median_s"])
         assert row["memory_bytes_per_vehicle"] > 0
         assert row["scan_body_fusions"] >= 1  # kernels per step of the compiled scan
+        # Compiled with jaxquad.COMPILER_OPTIONS; the same program with XLA's defaults beside.
+        assert row["xla_defaults"]["compile_s"] > 0
+        assert row["xla_defaults"]["vehicle_steps_per_s"] > 0
     assert "rk4 float32" in out and "jaxquad" in out
 
 

@@ -285,6 +285,35 @@ def test_no_recompilation_for_new_values():
     assert _rollout._cache_size() == before
 
 
+def test_compiler_options_change_compile_time_only():
+    """A program compiled with jaxquad.COMPILER_OPTIONS (XLA's elemental CPU emitters) gives
+    the states and gradients of XLA's default options: the crazyflie (rotor drag, motor lag)
+    under random commands, and the gradient of a loss of its final state (Euler steps) with
+    respect to every parameter."""
+    p = jq.preset("crazyflie")
+    n = 6
+    rng = np.random.default_rng(4)
+    s0 = jax.vmap(lambda _: jq.hover_state(p))(jnp.arange(n))
+    s0 = s0.replace(omega=jnp.asarray(rng.normal(0.0, 2.0, (n, 3))))
+    commands = jnp.asarray(rng.normal(1790.0, 60.0, (n, 200, 4)))
+
+    def final(params):
+        return jq.batch_rollout(params, s0, commands, 1e-3, save="final")
+
+    def loss(params):  # the gradient by Euler steps (a quarter of RK4's compile time)
+        out = jq.batch_rollout(params, s0, commands, 1e-3, method="euler", save="final")
+        return jnp.sum(out.pos**2) + jnp.sum(out.omega**2)
+
+    def run(fn, options):
+        return jax.jit(fn, compiler_options=options).lower(p).compile()(p)
+
+    got, ref = run(final, jq.COMPILER_OPTIONS), run(final, None)
+    assert np.all(np.isfinite(got.pos)) and float(jnp.max(jnp.abs(got.pos))) > 1e-3
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15), got, ref)
+    got, ref = run(jax.grad(loss), jq.COMPILER_OPTIONS), run(jax.grad(loss), None)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-300), got, ref)
+
+
 # --------------------------------------------------------------------------- gradients
 
 
