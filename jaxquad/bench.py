@@ -822,6 +822,7 @@ def run_bench(opts: BenchOptions, log: Callable[[str], None] = _log) -> dict:
         "load_average_before": list(load_before),
         "load_average_after": list(load_after),
         "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "compiler_options": dict(COMPILER_OPTIONS),
         "vehicle": {
             "preset": "seed004",
             "terms": list(opts.terms),

@@ -10,7 +10,8 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
-from collections.abc import Callable
+import types
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import jax
@@ -47,11 +48,12 @@ CommandFn = Callable[[Array, Any], Array]
 # XLA options for the top-level `jax.jit` of a program built on jaxquad
 # (``jax.jit(f, compiler_options=jaxquad.COMPILER_OPTIONS)``; JAX accepts compiler options on
 # the outermost jit only, so rollouts cannot carry them). jaxquad's own programs (the sweep,
-# the benchmark) compile with them. On the CPU: XLA's elemental fusion emitters instead of its
-# MLIR ones. Measured on rollouts: compiling takes 25-40 % less time (RK4 forward at N = 1000:
-# 1.31 -> 0.86 s; closed loop with the SE(3) controller: 2.06 -> 1.61 s), the kernels run as
-# fast, the states are bit-for-bit the same. Other backends ignore the option.
-COMPILER_OPTIONS: dict[str, Any] = {"xla_cpu_use_fusion_emitters": False}
+# identification, the benchmark) compile with them. On the CPU: XLA's elemental fusion
+# emitters instead of its MLIR ones. Measured on rollouts: compiling takes 25-40 % less time
+# (RK4 forward at N = 1000: 1.31 -> 0.86 s; closed loop with the SE(3) controller: 2.06 ->
+# 1.61 s), the kernels run as fast, and the states measured were bit-for-bit the same. Only
+# XLA's CPU compiler reads the option. Read-only: copy it to change it.
+COMPILER_OPTIONS: Mapping[str, Any] = types.MappingProxyType({"xla_cpu_use_fusion_emitters": False})
 
 
 @dataclasses.dataclass(frozen=True)

@@ -56,6 +56,7 @@ def test_quick_writes_the_measurements(quick):
     opts = bench.QUICK
     for key in ("device", "cpu", "cores", "jax", "load_average_before", "max_rss_mb", "notes"):
         assert key in res
+    assert res["compiler_options"] == dict(jaxquad.COMPILER_OPTIONS)
     assert res["options"]["n"] == list(opts.n)
     assert res["options"]["steps"] == opts.steps
     assert res["vehicle"]["terms"] == ["motor_lag"]
