@@ -31,8 +31,9 @@ def add_bench_parser(sub) -> None:
     bench = sub.add_parser(
         "bench",
         help="measure rollout throughput against the number of vehicles, with baselines",
-        description="Time jaxquad.batch_rollout (jit, final state only; compiled apart, then "
-        "the median of --repeats runs) on the seed004 quadcopter against the batch size N, "
+        description="Time jaxquad.batch_rollout (jit with jaxquad.COMPILER_OPTIONS, final "
+        "state only; compiled apart, then the median of --repeats runs) on the seed004 "
+        "quadcopter against the batch size N, "
         "with compile time and memory per vehicle, and the baselines in the same run: a "
         "hand-written batch-last RK4 in NumPy and in JAX, scipy solve_ivp per vehicle, and, "
         "when installed (pip install 'jaxquad[bench]'), crazyflow 0.4.0 and RotorPy 3.0.0. "
