@@ -771,19 +771,10 @@ def run_bench(opts: BenchOptions, log: Callable[[str], None] = _log) -> dict:
                             params, s, c, opts.dt, method=method, save="final", chunk=opts.chunk
                         )
 
-                    row, final = _measure_jit(
-                        "jaxquad",
-                        fwd,
-                        (state0, commands),
-                        opts.repeats,
-                        method,
-                        dtype,
-                        n,
-                        opts.steps,
-                        options=COMPILER_OPTIONS,
-                    )
-                    args = ("jaxquad", fwd, (state0, commands), opts.repeats)
-                    _also(row, "xla_defaults", _measure_jit(*args, method, dtype, n, opts.steps)[0])
+                    args = ("jaxquad", fwd, (state0, commands), opts.repeats, method, dtype)
+                    args += (n, opts.steps)
+                    row, final = _measure_jit(*args, options=COMPILER_OPTIONS)
+                    _also(row, "xla_defaults", _measure_jit(*args)[0])
                     results.append(row)
                     _run_baselines(
                         opts,
@@ -1112,31 +1103,16 @@ def _devices_child() -> int:
         for n in opts.n:
             commands = jnp.asarray(_commands(params, n, opts.steps, opts.seed), dtype)
             state0 = _initial_state(params, n)
+            timing = (opts.repeats, method, dtype, n, opts.steps)
             one, out1 = _measure_jit(
-                "jaxquad",
-                fwd,
-                (state0, commands),
-                opts.repeats,
-                method,
-                dtype,
-                n,
-                opts.steps,
-                options=COMPILER_OPTIONS,
+                "jaxquad", fwd, (state0, commands), *timing, options=COMPILER_OPTIONS
             )
             one["devices"] = 1
             place = NamedSharding(mesh, spec)
             s_sh = jax.device_put(state0, place)
             c_sh = jax.device_put(commands, place)
             many, out2 = _measure_jit(
-                "jaxquad",
-                sharded,
-                (s_sh, c_sh),
-                opts.repeats,
-                method,
-                dtype,
-                n,
-                opts.steps,
-                options=COMPILER_OPTIONS,
+                "jaxquad", sharded, (s_sh, c_sh), *timing, options=COMPILER_OPTIONS
             )
             many["devices"] = count
             many["speedup"] = one["median_s"] / many["median_s"]
