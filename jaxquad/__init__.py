@@ -13,11 +13,13 @@ from jaxquad.errors import UserError
 from jaxquad.integrate import (
     COMPILER_OPTIONS,
     TABLEAUS,
+    XLA_FLAGS,
     Tableau,
     batch_rollout,
     is_finite,
     rollout,
     step,
+    use_xla_flags,
 )
 from jaxquad.params import (
     Params,
@@ -56,6 +58,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "COMPILER_OPTIONS",
+    "XLA_FLAGS",
     "EulerState",
     "FunctionPolicy",
     "Params",
@@ -99,6 +102,7 @@ __all__ = [
     "step",
     "to_euler_state",
     "to_quat_state",
+    "use_xla_flags",
     "write_params_toml",
 ]
 

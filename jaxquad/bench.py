@@ -53,7 +53,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.dynamics import hover_state
-from jaxquad.integrate import COMPILER_OPTIONS, DEFAULT_CHUNK, TABLEAUS, Tableau, batch_rollout
+from jaxquad.integrate import (
+    COMPILER_OPTIONS,
+    TABLEAUS,
+    Tableau,
+    _forward_chunk,
+    batch_rollout,
+)
 from jaxquad.params import PRESETS, Params, Terms, params_from_dict
 from jaxquad.rotors import hover_speed
 from jaxquad.state import State
@@ -114,7 +120,7 @@ class BenchOptions:
     grad: bool = False
     grad_n: int = 1000
     grad_steps: int = 500
-    chunk: int | None = DEFAULT_CHUNK
+    chunk: int | str | None = "auto"
     seed: int = 0
 
 
@@ -814,6 +820,8 @@ def run_bench(opts: BenchOptions, log: Callable[[str], None] = _log) -> dict:
         "load_average_after": list(load_after),
         "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "compiler_options": dict(COMPILER_OPTIONS),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "chunk": _forward_chunk(opts.chunk),
         "vehicle": {
             "preset": "seed004",
             "terms": list(opts.terms),
@@ -1179,6 +1187,8 @@ def format_table(res: dict) -> str:
         f"{res['cpu']}, {res['cores']} cores, jax {res['jax']} on {res['device']}; "
         f"load average {res['load_average_before'][0]:.2f} before, "
         f"{res['load_average_after'][0]:.2f} after",
+        f"XLA_FLAGS={res.get('xla_flags') or '(none)'}; jaxquad's blocks of "
+        f"{res.get('chunk') or 'N'} vehicles",
         f"M vehicle-steps/s, median of {opts['repeats']} runs (baselines: of at most "
         f"{BASELINE_MAX_REPEATS}); (x) = jaxquad's speed-up over that baseline",
         "compile s: jit(..., compiler_options=jaxquad.COMPILER_OPTIONS).lower().compile() "

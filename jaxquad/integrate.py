@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
+import os
 import types
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -33,6 +34,8 @@ from jaxquad.state import (
 
 __all__ = [
     "COMPILER_OPTIONS",
+    "XLA_FLAGS",
+    "use_xla_flags",
     "Tableau",
     "TABLEAUS",
     "step",
@@ -48,12 +51,73 @@ CommandFn = Callable[[Array, Any], Array]
 # XLA options for the top-level `jax.jit` of a program built on jaxquad
 # (``jax.jit(f, compiler_options=jaxquad.COMPILER_OPTIONS)``; JAX accepts compiler options on
 # the outermost jit only, so rollouts cannot carry them). jaxquad's own programs (the sweep,
-# identification, the benchmark) compile with them. On the CPU: XLA's elemental fusion
-# emitters instead of its MLIR ones. Measured on rollouts: compiling takes 25-40 % less time
-# (RK4 forward at N = 1000: 1.31 -> 0.86 s; closed loop with the SE(3) controller: 2.06 ->
-# 1.61 s), the kernels run as fast, and the states measured were bit-for-bit the same. Only
-# XLA's CPU compiler reads the option. Read-only: copy it to change it.
-COMPILER_OPTIONS: Mapping[str, Any] = types.MappingProxyType({"xla_cpu_use_fusion_emitters": False})
+# identification, the benchmark) compile with them. Only XLA's CPU compiler reads them:
+# - XLA's elemental fusion emitters instead of its MLIR ones: compiling takes 25-40 % less
+#   time (RK4 forward at N = 1000: 1.31 -> 0.86 s; closed loop with the SE(3) controller: 2.06
+#   -> 1.61 s) and the kernels run as fast;
+# - 512-bit vectors where the CPU has them (AVX-512; XLA prefers 256 bits): RK4 forward
+#   8-20 % faster on this project's benchmark machine.
+# The states measured with them were bit-for-bit those of XLA's defaults. Read-only: copy it
+# to change it.
+COMPILER_OPTIONS: Mapping[str, Any] = types.MappingProxyType(
+    {"xla_cpu_use_fusion_emitters": False, "xla_cpu_prefer_vector_width": 512}
+)
+
+# XLA flags for the CPU, read from the XLA_FLAGS environment variable once, when JAX starts
+# its backends (unlike COMPILER_OPTIONS, they cannot be given to one jit). XLA:CPU compiles a
+# while loop whose body accesses fewer than `xla_cpu_small_while_loop_byte_threshold` bytes
+# (1 KiB by default) into one kernel, where it would otherwise run the body's kernels one by
+# one through its thunk executor, handing them between threads. At 4 MiB the step loops of
+# `batch_rollout`'s blocks qualify, and the reverse-mode loops of their derivatives do not
+# (compiled as one kernel they took 4x longer to compile). Measured on the 2-core benchmark
+# machine: RK4 forward at N = 1000 15-18 -> 28-36 M vehicle-steps/s (with blocks of 64),
+# closed loop with the SE(3) controller 3.3 -> 6.5 M/s. `jaxquad bench` and `jaxquad sweep`
+# set them for their own process; in Python, call `use_xla_flags()` before JAX starts.
+XLA_FLAGS = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=4194304"
+_SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
+
+
+def _jax_started() -> bool:
+    from jax._src import xla_bridge
+
+    started = getattr(xla_bridge, "backends_are_initialized", None)
+    return bool(started()) if started is not None else True
+
+
+def use_xla_flags() -> str:
+    """Add `jaxquad.XLA_FLAGS` to the XLA_FLAGS environment variable, for XLA to read when
+    JAX starts its backends: call it before JAX runs anything. A small-loop threshold already
+    in XLA_FLAGS is kept (yours wins), as is every other flag there.
+
+    Returns the XLA_FLAGS it leaves. Raises RuntimeError when JAX has already started and the
+    flags are not in effect (XLA reads XLA_FLAGS once).
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if _SMALL_LOOP_OPTION in flags:
+        return flags
+    if _jax_started():
+        raise RuntimeError(
+            "jaxquad.use_xla_flags(): JAX has already started its backends, so XLA has read "
+            "XLA_FLAGS; call it before JAX runs anything, or start Python with "
+            f"XLA_FLAGS='{XLA_FLAGS}'"
+        )
+    os.environ["XLA_FLAGS"] = f"{flags} {XLA_FLAGS}".strip()
+    return os.environ["XLA_FLAGS"]
+
+
+def _small_loops() -> bool:
+    """Whether XLA_FLAGS raise XLA's small-loop threshold to a `batch_rollout` block's step
+    loop (about 0.6 MB for 128 vehicles; see `XLA_FLAGS`)."""
+    for flag in os.environ.get("XLA_FLAGS", "").split():
+        if flag.startswith("--xla_backend_extra_options="):
+            for item in flag.split("=", 1)[1].split(","):
+                key, _, value = item.partition("=")
+                if key.strip() == _SMALL_LOOP_OPTION:
+                    try:
+                        return int(value) >= 1 << 20
+                    except ValueError:
+                        return False
+    return False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -480,10 +544,23 @@ def params_axes(params: Params) -> Params:
     return Params(**axes, terms=params.terms)
 
 
-# Forward blocks: measured on the CPU (seed004 with motor lag, RK4 float32, interleaved in one
-# process), blocks of 256 against 512: N = 1000 16.4-16.7 against 15.3-16.4 M/s, N = 2000
-# 14.6-16.1 against 14.2-14.7, N = 100 000 14.5 against 13.3.
+# Forward blocks, measured on the CPU (seed004 with motor lag, RK4 float32, interleaved in one
+# process). With each block's step loop one kernel (`XLA_FLAGS`), small blocks that stay in
+# L1 win: N = 1000 64 -> 33, 128 -> 28-36, 256 -> 22-29 M/s; N = 10 000 33 / 28 / 25; N =
+# 100 000 31 / 27 / 24. Without, each kernel's dispatch costs the same for any block, and 256
+# wins: N = 1000 256 -> 18, 128 -> 16-17, 64 -> 13 M/s (512 -> 15-16 earlier).
 DEFAULT_CHUNK = 256
+SMALL_LOOP_CHUNK = 64
+
+
+def _forward_chunk(chunk: int | str | None) -> int | None:
+    if chunk != "auto":
+        if chunk is not None and (
+            isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1
+        ):
+            raise ValueError(f"chunk must be a positive integer, None or 'auto', got {chunk!r}")
+        return None if chunk is None else int(chunk)
+    return SMALL_LOOP_CHUNK if _small_loops() else DEFAULT_CHUNK
 
 
 def batch_rollout(
@@ -496,7 +573,7 @@ def batch_rollout(
     save: str | int = "all",
     steps: int | None = None,
     t0: float | Array = 0.0,
-    chunk: int | None = DEFAULT_CHUNK,
+    chunk: int | str | None = "auto",
     return_memory: bool = False,
 ) -> State | EulerState | tuple[State | EulerState, Any]:
     """`rollout` for N vehicles at once.
@@ -509,7 +586,9 @@ def batch_rollout(
 
     Underneath, the step runs on a component-first layout (each state component a contiguous
     row of vehicles), and batches larger than `chunk` vehicles run block after block so that
-    each block stays in cache (None: one block). Results do not depend on `chunk` beyond
+    each block stays in cache (None: one block; "auto": `SMALL_LOOP_CHUNK` (64) when
+    `XLA_FLAGS` in the environment let XLA compile each block's step loop into one kernel,
+    `DEFAULT_CHUNK` (256) otherwise). Results do not depend on `chunk` beyond
     rounding (the compiled code differs with the block's size; to reproduce results to the
     last bit, keep the block size). Derivatives (reverse and forward mode) run in blocks of
     at least `DERIVATIVE_CHUNK` vehicles, which reverse mode prefers, with the steps
@@ -541,7 +620,7 @@ def batch_rollout(
         method=method,
         save=save,
         steps=steps,
-        chunk=chunk,
+        chunk=_forward_chunk(chunk),
         memory=bool(return_memory),
     )
 
@@ -625,7 +704,9 @@ def _batch_rollout(params, state0, commands, policy, dt, t0, *, method, save, st
     same = _block_size(n, chunk) == _block_size(n, derivative_chunk)
     if same or _holds_user_code(policy):  # (see _scan_rollout)
         return run(params, state0, commands, policy, dt, t0, chunk=chunk)
-    forward = functools.partial(run, chunk=chunk)
+    # The forward blocks are never differentiated themselves, so they may read the inputs
+    # in place (see _blocked_rollout).
+    forward = functools.partial(run, chunk=chunk, in_place=True)
     derivative = functools.partial(run, chunk=derivative_chunk)
     return _with_derivatives_of(forward, derivative)(params, state0, commands, policy, dt, t0)
 
@@ -635,35 +716,59 @@ def _block_size(n: int, chunk: int | None) -> int:
 
 
 def _blocked_rollout(
-    params, state0, commands, policy, dt, t0, *, method, save, steps, memory, chunk
+    params, state0, commands, policy, dt, t0, *, method, save, steps, memory, chunk, in_place=False
 ):
+    """Blocks of `chunk` vehicles, one after another, so each block's working set stays in
+    cache for the whole scan. Every block holds `chunk` real vehicles (each vehicle's result
+    then comes from the same compiled code whatever N):
+    - in_place: block b reads vehicles min(b chunk, N - chunk) ... + chunk of the inputs with a
+      dynamic slice (the last block repeats some vehicles of the one before it when chunk does
+      not divide N). No copy of the inputs, whose padding cost 30 % of the time at N = 100 000
+      (commands of 1.6 GB); a dynamic slice of a closed-over array transposes to an update of
+      the whole array per block, so only for code that is not differentiated.
+    - otherwise: the inputs padded with copies of the last vehicle and cut into blocks.
+    """
     run = functools.partial(_block_rollout, method=method, save=save, steps=steps, memory=memory)
     n = jax.tree.leaves(state0)[0].shape[0]
     if chunk is None or n <= chunk:
         return run(params, state0, commands, policy, dt, t0)
 
-    # Blocks of `chunk` vehicles, one after another, so each block's working set stays in
-    # cache for the whole scan. The last block is padded with copies of the last vehicle.
     blocks = -(-n // chunk)
+    axes = params_axes(params)
+    batched = {k: getattr(params, k) for k in leaf_ndims() if getattr(axes, k) == 0}
+    inputs = (batched, state0, None if commands is None else jnp.asarray(commands))
+
+    def one_block(block):
+        leaves, state, cmd = block
+        return run(params.replace(**leaves, terms=params.terms), state, cmd, policy, dt, t0)
+
+    if in_place:
+        tail = n - (blocks - 1) * chunk  # vehicles of the last block not in the one before
+
+        def one(start):
+            take = functools.partial(
+                jax.lax.dynamic_slice_in_dim, start_index=start, slice_size=chunk
+            )
+            return one_block(jax.tree.map(take, inputs))
+
+        starts = jnp.minimum(jnp.arange(blocks) * chunk, n - chunk)
+        out = jax.lax.map(one, starts)
+
+        def assemble(x):
+            if tail == chunk:
+                return x.reshape((n,) + x.shape[2:])
+            head = x[:-1].reshape(((blocks - 1) * chunk,) + x.shape[2:])
+            return jnp.concatenate([head, x[-1, chunk - tail :]])
+
+        return jax.tree.map(assemble, out)
+
     pad = blocks * chunk - n
 
     def split(x):
         x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
         return x.reshape((blocks, chunk) + x.shape[1:])
 
-    axes = params_axes(params)
-    batched = {k: getattr(params, k) for k in leaf_ndims() if getattr(axes, k) == 0}
-    xs = (
-        jax.tree.map(split, batched),
-        jax.tree.map(split, state0),
-        None if commands is None else split(jnp.asarray(commands)),
-    )
-
-    def one(block):
-        leaves, state, cmd = block
-        return run(params.replace(**leaves, terms=params.terms), state, cmd, policy, dt, t0)
-
-    out = jax.lax.map(one, xs)
+    out = jax.lax.map(one_block, jax.tree.map(split, inputs))
     return jax.tree.map(lambda x: x.reshape((blocks * chunk,) + x.shape[2:])[:n], out)
 
 

@@ -258,6 +258,28 @@ def test_batch_rollout_equals_vmap_of_rollout():
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=1e-13), blocked, pol)
 
 
+def test_blocks_hold_real_vehicles_so_results_do_not_depend_on_n():
+    """Forward blocks read the inputs in place; when the block size does not divide N the
+    last block starts earlier (repeating vehicles of the one before it), so every vehicle is
+    computed by the same compiled block as in a batch of exactly one block: the same bits."""
+    p = jq.preset("crazyflie")
+    rng = np.random.default_rng(11)
+    n, chunk = 7, 3
+    s0 = jax.vmap(lambda _: jq.hover_state(p))(jnp.arange(n))
+    s0 = s0.replace(omega=jnp.asarray(rng.normal(0.0, 2.0, (n, 3))))
+    commands = jnp.asarray(rng.normal(1790.0, 60.0, (n, 120, 4)))
+
+    def run(lo, hi):
+        s = jax.tree.map(lambda x: x[lo:hi], s0)
+        return jq.batch_rollout(p, s, commands[lo:hi], 1e-3, save="final", chunk=chunk)
+
+    whole = run(0, n)
+    for lo in (0, 3, 4):  # the blocks of 7 vehicles: 0-2, 3-5, 4-6
+        alone = run(lo, lo + chunk)
+        for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(alone), strict=True):
+            np.testing.assert_array_equal(a[lo : lo + chunk], b)
+
+
 def test_a_diverging_vehicle_is_flagged_and_does_not_disturb_the_others():
     p = jq.preset("seed004")
     s0 = jax.vmap(lambda _: jq.hover_state(p))(jnp.arange(3))
@@ -312,6 +334,84 @@ def test_compiler_options_change_compile_time_only():
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15), got, ref)
     got, ref = run(jax.grad(loss), jq.COMPILER_OPTIONS), run(jax.grad(loss), None)
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-300), got, ref)
+
+
+_FLAGS_CHILD = """
+import json, sys
+import jaxquad as jq
+if sys.argv[1] == "flags":
+    jq.use_xla_flags()
+import jax, jax.numpy as jnp, numpy as np
+from jaxquad.integrate import _forward_chunk
+from jaxquad.bench import bench_vehicle
+p = bench_vehicle(dtype=jnp.float32)  # seed004 with motor lag
+n, steps = 130, 300
+rng = np.random.default_rng(7)
+s0 = jax.vmap(lambda _: jq.hover_state(p))(jnp.arange(n))
+s0 = s0.replace(omega=jnp.asarray(rng.normal(0.0, 1.0, (n, 3)), jnp.float32))
+cmd = jnp.asarray(rng.normal(float(jq.hover_speed(p)), 40.0, (n, steps, 4)), jnp.float32)
+fn = jax.jit(lambda c: jq.batch_rollout(p, s0, c, 1e-3, save="final"),
+             compiler_options=jq.COMPILER_OPTIONS)
+compiled = fn.lower(cmd).compile()
+out = compiled(cmd)
+np.savez(sys.argv[2], *[np.asarray(x) for x in jax.tree.leaves(out)])
+text = compiled.as_text()
+print(json.dumps({"small_calls": text.count('xla_cpu_small_call="true"'),
+                  "chunk": _forward_chunk("auto")}))
+"""
+
+
+def test_xla_flags_compile_each_blocks_step_loop_into_one_kernel(tmp_path):
+    """With jaxquad.XLA_FLAGS (set by use_xla_flags before JAX starts, in a fresh process),
+    XLA compiles the step loop of each block into one kernel (a loop tagged
+    xla_cpu_small_call, which it does not do without them), batch_rollout runs blocks of 64
+    vehicles, and the final states agree with those computed without the flags."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    def child(mode):
+        env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+        path = tmp_path / f"{mode}.npz"
+        proc = subprocess.run(
+            [sys.executable, "-c", _FLAGS_CHILD, mode, str(path)],
+            capture_output=True,
+            text=True,
+            env=env,
+            check=False,
+            timeout=300,
+        )
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        with np.load(path) as data:
+            leaves = [data[k] for k in sorted(data.files, key=lambda k: int(k.split("_")[1]))]
+        return json.loads(proc.stdout.strip().splitlines()[-1]), leaves
+
+    on, got = child("flags")
+    off, ref = child("none")
+    assert (on["chunk"], off["chunk"]) == (64, 256)
+    assert on["small_calls"] > off["small_calls"]
+    assert float(np.max(np.abs(got[2][:, :3]))) > 1e-2  # the vehicles turned (quat x, y, z)
+    for a, b in zip(got, ref, strict=True):
+        np.testing.assert_allclose(a, b, rtol=2e-5, atol=2e-5)
+
+
+def test_use_xla_flags_keeps_a_threshold_and_refuses_once_jax_started(monkeypatch):
+    from jaxquad.integrate import _forward_chunk
+
+    jnp.ones(1).block_until_ready()  # JAX has started in this process
+    mine = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=2097152"
+    monkeypatch.setenv("XLA_FLAGS", f"--xla_force_host_platform_device_count=1 {mine}")
+    assert jq.use_xla_flags() == f"--xla_force_host_platform_device_count=1 {mine}"
+    assert _forward_chunk("auto") == 64
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+    with pytest.raises(RuntimeError, match="already started"):
+        jq.use_xla_flags()
+    assert _forward_chunk("auto") == 256
+    assert (_forward_chunk(None), _forward_chunk(100)) == (None, 100)
+    for bad in (0, -3, 2.5, True, "all"):
+        with pytest.raises(ValueError, match="chunk"):
+            _forward_chunk(bad)
 
 
 # --------------------------------------------------------------------------- gradients
