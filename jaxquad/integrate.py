@@ -551,6 +551,7 @@ def params_axes(params: Params) -> Params:
 # wins: N = 1000 256 -> 18, 128 -> 16-17, 64 -> 13 M/s (512 -> 15-16 earlier).
 DEFAULT_CHUNK = 256
 SMALL_LOOP_CHUNK = 64
+_LANES = 16  # float32 lanes of a 512-bit vector
 
 
 def _forward_chunk(chunk: int | str | None) -> int | None:
@@ -730,10 +731,6 @@ def _blocked_rollout(
     """
     run = functools.partial(_block_rollout, method=method, save=save, steps=steps, memory=memory)
     n = jax.tree.leaves(state0)[0].shape[0]
-    if chunk is None or n <= chunk:
-        return run(params, state0, commands, policy, dt, t0)
-
-    blocks = -(-n // chunk)
     axes = params_axes(params)
     batched = {k: getattr(params, k) for k in leaf_ndims() if getattr(axes, k) == 0}
     inputs = (batched, state0, None if commands is None else jnp.asarray(commands))
@@ -741,6 +738,21 @@ def _blocked_rollout(
     def one_block(block):
         leaves, state, cmd = block
         return run(params.replace(**leaves, terms=params.terms), state, cmd, policy, dt, t0)
+
+    def padded(x, width):  # copies of the last vehicle up to `width`
+        return jnp.concatenate([x, jnp.repeat(x[-1:], width - n, axis=0)]) if width > n else x
+
+    if chunk is None or n <= chunk:
+        # A block of 8 or more vehicles, not a multiple of the 16 float32 lanes of a 512-bit
+        # vector, is padded to one: its vector loops then need no remainder loop (with
+        # XLA_FLAGS, compile at N = 10 1.42 -> 1.19 s, at N = 40 1.02 -> 0.81 s, float32).
+        width = -(-n // _LANES) * _LANES
+        if chunk is None or n < _LANES // 2 or width == n or width > chunk:
+            return run(params, state0, commands, policy, dt, t0)
+        out = one_block(jax.tree.map(lambda x: padded(x, width), inputs))
+        return jax.tree.map(lambda x: x[:n], out)
+
+    blocks = -(-n // chunk)
 
     if in_place:
         tail = n - (blocks - 1) * chunk  # vehicles of the last block not in the one before
@@ -762,11 +774,8 @@ def _blocked_rollout(
 
         return jax.tree.map(assemble, out)
 
-    pad = blocks * chunk - n
-
     def split(x):
-        x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
-        return x.reshape((blocks, chunk) + x.shape[1:])
+        return padded(x, blocks * chunk).reshape((blocks, chunk) + x.shape[1:])
 
     out = jax.lax.map(one_block, jax.tree.map(split, inputs))
     return jax.tree.map(lambda x: x.reshape((blocks * chunk,) + x.shape[2:])[:n], out)

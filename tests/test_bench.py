@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import os
 
 import jax
 import numpy as np
@@ -57,6 +58,12 @@ def test_quick_writes_the_measurements(quick):
     for key in ("device", "cpu", "cores", "jax", "load_average_before", "max_rss_mb", "notes"):
         assert key in res
     assert res["compiler_options"] == dict(jaxquad.COMPILER_OPTIONS)
+    # The XLA flags of the process and the block size they chose ("auto").
+    assert res["xla_flags"] == os.environ.get("XLA_FLAGS", "")
+    assert res["chunk"] == (
+        64 if "xla_cpu_small_while_loop_byte_threshold" in res["xla_flags"] else 256
+    )
+    assert f"jaxquad's blocks of {res['chunk']} vehicles" in out
     assert res["options"]["n"] == list(opts.n)
     assert res["options"]["steps"] == opts.steps
     assert res["vehicle"]["terms"] == ["motor_lag"]

@@ -278,6 +278,13 @@ def test_blocks_hold_real_vehicles_so_results_do_not_depend_on_n():
         alone = run(lo, lo + chunk)
         for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(alone), strict=True):
             np.testing.assert_array_equal(a[lo : lo + chunk], b)
+    # A block of 8 or more vehicles is padded to a multiple of 16 (a chunk of 64 pads 7 + 3
+    # = 10 vehicles to 16): the same states as one block of exactly 10.
+    ten = jax.tree.map(lambda x: jnp.concatenate([x, x[:3]]), (s0, commands))
+    got = jq.batch_rollout(p, *ten, 1e-3, save="final", chunk=64)
+    ref = jq.batch_rollout(p, *ten, 1e-3, save="final", chunk=None)
+    assert got.pos.shape == (10, 3)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-13), got, ref)
 
 
 def test_a_diverging_vehicle_is_flagged_and_does_not_disturb_the_others():
