@@ -7,7 +7,7 @@ import os
 import sys
 from pathlib import Path
 
-from jaxquad.cli_options import integer, number, xla_flags_for_command
+from jaxquad.cli_options import integer, number
 from jaxquad.errors import UserError
 
 __all__ = ["add_sweep_parser"]
@@ -162,7 +162,6 @@ def _cpu_devices(args: argparse.Namespace) -> None:
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     _cpu_devices(args)
-    xla_flags_for_command()
     _initialize_distributed(args)
     import jax
 

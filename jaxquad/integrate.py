@@ -71,8 +71,10 @@ COMPILER_OPTIONS: Mapping[str, Any] = types.MappingProxyType(
 # `batch_rollout`'s blocks qualify, and the reverse-mode loops of their derivatives do not
 # (compiled as one kernel they took 4x longer to compile). Measured on the 2-core benchmark
 # machine: RK4 forward at N = 1000 15-18 -> 28-36 M vehicle-steps/s (with blocks of 64),
-# closed loop with the SE(3) controller 3.3 -> 6.5 M/s. `jaxquad bench` and `jaxquad sweep`
-# set them for their own process; in Python, call `use_xla_flags()` before JAX starts.
+# closed loop with the SE(3) controller 3.3 -> 6.5 M/s. `jaxquad bench` sets them for its own
+# process (not `jaxquad sweep`: its blocks of 1024 vehicles per device are above the threshold,
+# and it ran 9.4-9.6 M/s with them against 10.7-11.0 without); in Python, call
+# `use_xla_flags()` before JAX starts.
 XLA_FLAGS = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=4194304"
 _SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
 
