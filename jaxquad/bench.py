@@ -940,19 +940,20 @@ def _crazyflow_forward(opts, params, method, dtype, n, state0, cmd_np, checks, r
     sim.rotor_vel_control(jnp.asarray(held[:, None, :] * rpm, sim.data.states.pos.dtype))
     data = sim.data
     step = sim._step
+
+    def timed(options):
+        """Compile crazyflow's step from empty caches with XLA `options`, warm up, time."""
+        jax.clear_caches()
+        start = time.perf_counter()
+        compiled = step.lower(data, n_steps=opts.steps).compile(compiler_options=options)
+        seconds = time.perf_counter() - start
+        out = jax.block_until_ready(compiled(data))
+        run = lambda: jax.block_until_ready(compiled(data))  # noqa: E731
+        return out, seconds, _median_time(run, repeats, BASELINE_BUDGET_S)
+
     # As shipped (crazyflow's own jit, XLA's default options), and with jaxquad's.
-    jax.clear_caches()
-    start = time.perf_counter()
-    compiled = step.lower(data, n_steps=opts.steps).compile()
-    compile_s = time.perf_counter() - start
-    out = jax.block_until_ready(compiled(data))
-    times = _median_time(lambda: jax.block_until_ready(compiled(data)), repeats, BASELINE_BUDGET_S)
-    jax.clear_caches()
-    start = time.perf_counter()
-    same = step.lower(data, n_steps=opts.steps).compile(compiler_options=COMPILER_OPTIONS)
-    same_compile_s = time.perf_counter() - start
-    jax.block_until_ready(same(data))
-    same_times = _median_time(lambda: jax.block_until_ready(same(data)), repeats, BASELINE_BUDGET_S)
+    out, compile_s, times = timed(None)
+    _, same_compile_s, same_times = timed(COMPILER_OPTIONS)
     # Same model, same held command: the NumPy baseline on a few of the vehicles.
     k = min(n, 16)
     sub_state = jax.tree.map(lambda x: np.asarray(x)[:k], state0)

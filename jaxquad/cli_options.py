@@ -23,17 +23,7 @@ __all__ = [
     "add_vehicle_options",
     "load_vehicle",
     "whole_steps",
-    "xla_flags_for_command",
 ]
-
-
-def xla_flags_for_command() -> None:
-    """jaxquad's XLA flags (`jaxquad.XLA_FLAGS`) for this command's process, before JAX
-    starts; a command run from Python after JAX has started keeps what XLA has read."""
-    from jaxquad.integrate import _jax_started, use_xla_flags
-
-    if not _jax_started():
-        use_xla_flags()
 
 
 def number(kind: str = "any") -> Callable[[str], float]:
