@@ -365,14 +365,17 @@ def _holds_user_code(policy: Policy | None) -> bool:
     return any(_holds_user_code(x) for x in inner if isinstance(x, Policy))
 
 
-def _differentiated_by_split(fn: Callable[..., Any]) -> Callable[..., Any]:
-    """fn, whose derivatives are those of fn traced within `jaxquad.state.split_components`:
-    the same values, with the forward code that runs fastest and derivative code that
-    transposes to few, large kernels."""
+def _differentiated_by_split(
+    fn: Callable[..., Any], derivative: Callable[..., Any] | None = None
+) -> Callable[..., Any]:
+    """fn, whose derivatives are those of `derivative` (default: fn itself; the same values)
+    traced within `jaxquad.state.split_components`: the forward code that runs fastest and
+    derivative code that transposes to few, large kernels."""
+    derivative = fn if derivative is None else derivative
 
     def split(*args):
         with split_components():
-            return fn(*args)
+            return derivative(*args)
 
     return _with_derivatives_of(fn, split)
 
@@ -402,7 +405,10 @@ def _scan_rollout(
     steps: int,
     memory: bool = False,
     packed: bool = False,
+    vehicles: int | None = None,
 ) -> Any:
+    """The rollout's scan. vehicles: the batch width when every leaf carries the vehicles on
+    its last axis (`_block_rollout`; None for one vehicle)."""
     tableau = _tableau(method)
     every = _save_every(save, steps)
     inv_inertia = inverse_inertia(params)
@@ -423,32 +429,49 @@ def _scan_rollout(
         def advance(params, inv_inertia, state, fn, t, dt):
             return _rk_step(params, inv_inertia, state, fn, t, dt, tableau)
 
+    def advance_derivative(params, inv_inertia, state, fn, t, dt):
+        # Every parameter as wide as the block: the derivative of a step with respect to a
+        # shared parameter then sums over the vehicles once, where each use of a (..., 1)
+        # parameter would transpose to a sum of its own.
+        if vehicles is not None:
+            params, inv_inertia = jax.tree.map(
+                lambda x: jnp.broadcast_to(x, x.shape[:-1] + (vehicles,)), (params, inv_inertia)
+            )
+        return advance(params, inv_inertia, state, fn, t, dt)
+
     # Every value a step uses is an argument (see `_differentiated_by_split`).
     if policy is not None:
         memory0 = policy.init(state0, t0)
         carry0 = (to_carry(state0), memory0)
 
-        def step_of(params, inv_inertia, policy, dt, t0, carry, k):
-            state, memory = carry
-            t = t0 + k.astype(dtype) * dt
-            memory = policy.update(memory, t, from_carry(state), dt)
-            state = advance(params, inv_inertia, state, lambda tt, s: policy(memory, tt, s), t, dt)
-            return state, memory
+        def step_with(advance):
+            def step_of(params, inv_inertia, policy, dt, t0, carry, k):
+                state, memory = carry
+                t = t0 + k.astype(dtype) * dt
+                memory = policy.update(memory, t, from_carry(state), dt)
+                fn = lambda tt, s: policy(memory, tt, s)  # noqa: E731
+                return advance(params, inv_inertia, state, fn, t, dt), memory
+
+            return step_of
 
         xs = jnp.arange(steps)
     else:
         carry0 = (to_carry(state0), ())
         commands = jnp.asarray(commands, dtype)
 
-        def step_of(params, inv_inertia, policy, dt, t0, carry, inputs):
-            state, memory = carry
-            k, command = inputs
-            t = t0 + k.astype(dtype) * dt
-            return advance(params, inv_inertia, state, lambda tt, s: command, t, dt), memory
+        def step_with(advance):
+            def step_of(params, inv_inertia, policy, dt, t0, carry, inputs):
+                state, memory = carry
+                k, command = inputs
+                t = t0 + k.astype(dtype) * dt
+                return advance(params, inv_inertia, state, lambda tt, s: command, t, dt), memory
+
+            return step_of
 
         xs = (jnp.arange(steps), commands)
 
-    step = _differentiated_by_split(step_of)
+    step_of = step_with(advance)
+    step = _differentiated_by_split(step_of, step_with(advance_derivative))
     if _holds_user_code(policy):
         # A user's function may close over values being differentiated, which a custom
         # derivative rule cannot see: then differentiate the plain step.
@@ -665,8 +688,11 @@ def _to_batch_last(params: Params) -> Params:
     return Params(**leaves, terms=params.terms)
 
 
-def _block_rollout(params, state0, commands, policy, dt, t0, *, method, save, steps, memory):
-    """One block of vehicles in the component-first layout (leading batch axis in and out)."""
+def _block_rollout(
+    params, state0, commands, policy, dt, t0, *, method, save, steps, memory, derivative
+):
+    """One block of vehicles in the component-first layout (leading batch axis in and out).
+    derivative: the block is traced for its derivatives (see `_batch_rollout`)."""
     # Inside the scan every array is component-first with the vehicles on the last axis, so
     # each component is a contiguous row of vehicles and the step vectorises across them.
     state = jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), state0)
@@ -687,8 +713,11 @@ def _block_rollout(params, state0, commands, policy, dt, t0, *, method, save, st
         memory=memory,
         # A command array with a wrench of the command alone: the wrench is the same at
         # every stage of a step and the plain step computes it once; otherwise the packed
-        # step (measured faster in both cases).
-        packed=policy is not None or wrench_depends_on_state(params.terms),
+        # step (measured faster in both cases). Derivatives take the plain step: the packed
+        # one's concatenated stages transpose to slow kernels (the gradient of a 500-step
+        # rollout of 1000 vehicles ran 10-25 % faster and compiled in 20 % less time).
+        packed=not derivative and (policy is not None or wrench_depends_on_state(params.terms)),
+        vehicles=jax.tree.leaves(state0)[0].shape[0],
     )
     return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), out)
 
@@ -702,24 +731,31 @@ DERIVATIVE_CHUNK = 4096
 @functools.partial(jax.jit, static_argnames=("method", "save", "steps", "chunk", "memory"))
 def _batch_rollout(params, state0, commands, policy, dt, t0, *, method, save, steps, chunk, memory):
     run = functools.partial(_blocked_rollout, method=method, save=save, steps=steps, memory=memory)
-    n = jax.tree.leaves(state0)[0].shape[0]
-    derivative_chunk = None if chunk is None else max(chunk, DERIVATIVE_CHUNK)
-    same = _block_size(n, chunk) == _block_size(n, derivative_chunk)
-    if same or _holds_user_code(policy):  # (see _scan_rollout)
+    if _holds_user_code(policy):  # (see _scan_rollout)
         return run(params, state0, commands, policy, dt, t0, chunk=chunk)
     # The forward blocks are never differentiated themselves, so they may read the inputs
-    # in place (see _blocked_rollout).
+    # in place (see _blocked_rollout); derivatives run on blocks of their own.
     forward = functools.partial(run, chunk=chunk, in_place=True)
-    derivative = functools.partial(run, chunk=derivative_chunk)
+    derivative_chunk = None if chunk is None else max(chunk, DERIVATIVE_CHUNK)
+    derivative = functools.partial(run, chunk=derivative_chunk, derivative=True)
     return _with_derivatives_of(forward, derivative)(params, state0, commands, policy, dt, t0)
 
 
-def _block_size(n: int, chunk: int | None) -> int:
-    return n if chunk is None else min(n, chunk)
-
-
 def _blocked_rollout(
-    params, state0, commands, policy, dt, t0, *, method, save, steps, memory, chunk, in_place=False
+    params,
+    state0,
+    commands,
+    policy,
+    dt,
+    t0,
+    *,
+    method,
+    save,
+    steps,
+    memory,
+    chunk,
+    in_place=False,
+    derivative=False,
 ):
     """Blocks of `chunk` vehicles, one after another, so each block's working set stays in
     cache for the whole scan. Every block holds `chunk` real vehicles (each vehicle's result
@@ -731,7 +767,9 @@ def _blocked_rollout(
       the whole array per block, so only for code that is not differentiated.
     - otherwise: the inputs padded with copies of the last vehicle and cut into blocks.
     """
-    run = functools.partial(_block_rollout, method=method, save=save, steps=steps, memory=memory)
+    run = functools.partial(
+        _block_rollout, method=method, save=save, steps=steps, memory=memory, derivative=derivative
+    )
     n = jax.tree.leaves(state0)[0].shape[0]
     axes = params_axes(params)
     batched = {k: getattr(params, k) for k in leaf_ndims() if getattr(axes, k) == 0}

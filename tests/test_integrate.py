@@ -10,7 +10,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 import jaxquad as jq
-from jaxquad.integrate import _rollout
+from jaxquad.integrate import _rollout, params_axes
 
 # --------------------------------------------------------------------------- seed scenario
 
@@ -526,6 +526,30 @@ def test_batch_gradients_in_blocks_equal_those_of_single_rollouts():
         _, got = jax.jvp(lambda q, cmd=cmd: loss(q, s0, cmd, 2), (p,), (tangent,))
         _, want = jax.jvp(lambda q, cmd=cmd: reference(q, s0, cmd), (p,), (tangent,))
         np.testing.assert_allclose(got, want, rtol=1e-9)
+
+    # One mass and one inertia per vehicle, the other parameters shared (the derivative
+    # blocks widen the shared ones to the block and sum over its vehicles).
+    spread = jnp.asarray(rng.uniform(0.9, 1.1, n))
+    batch = p.replace(mass=p.mass * spread, inertia=p.inertia * spread[:, None, None])
+    axes = params_axes(batch)
+
+    def reference_batch(params, state0, cmd):
+        one = jax.vmap(
+            lambda q, s, c: jq.rollout(q, s, c, 1e-3, method="euler", steps=steps, save="final"),
+            in_axes=(axes, 0, 0),
+        )(params, state0, cmd)
+        return jnp.sum(one.pos**2) + jnp.sum(one.omega**2)
+
+    want = jax.grad(reference_batch)(batch, s0, commands)
+    for chunk in (2, None):
+        got = jax.grad(loss)(batch, s0, commands, chunk)
+        jax.tree.map(
+            lambda a, b: np.testing.assert_allclose(
+                a, b, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(b)))
+            ),
+            got,
+            want,
+        )
 
 
 def test_gradient_with_respect_to_a_value_a_command_function_closes_over():
