@@ -25,7 +25,8 @@ def add_sweep_parser(sub) -> None:
         "attitude, body rates and velocity, recovering to hover with a controller built for "
         "the nominal vehicle. Writes summary.json, vehicles.npz, study.toml (reproduces the "
         "study) and plots into --out, chunk by chunk (--resume finishes a killed sweep). "
-        "Without --config the embedded default study runs (see the README).",
+        "Without --config the embedded default study runs (see the README). The process runs "
+        "with jaxquad.XLA_FLAGS added to XLA_FLAGS.",
     )
     group = sweep.add_mutually_exclusive_group()
     group.add_argument(
@@ -162,6 +163,10 @@ def _cpu_devices(args: argparse.Namespace) -> None:
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     _cpu_devices(args)
+    from jaxquad.integrate import _jax_started, use_xla_flags
+
+    if not _jax_started():  # jaxquad.XLA_FLAGS for this process (a run from Python keeps its own)
+        use_xla_flags()
     _initialize_distributed(args)
     import jax
 

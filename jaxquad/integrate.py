@@ -66,16 +66,19 @@ COMPILER_OPTIONS: Mapping[str, Any] = types.MappingProxyType(
 # XLA flags for the CPU, read from the XLA_FLAGS environment variable once, when JAX starts
 # its backends (unlike COMPILER_OPTIONS, they cannot be given to one jit). XLA:CPU compiles a
 # while loop whose body accesses fewer than `xla_cpu_small_while_loop_byte_threshold` bytes
-# (1 KiB by default) into one kernel, where it would otherwise run the body's kernels one by
-# one through its thunk executor, handing them between threads. At 4 MiB the step loops of
-# `batch_rollout`'s blocks qualify, and the reverse-mode loops of their derivatives do not
-# (compiled as one kernel they took 4x longer to compile). Measured on the 2-core benchmark
-# machine: RK4 forward at N = 1000 15-18 -> 28-36 M vehicle-steps/s (with blocks of 64),
-# closed loop with the SE(3) controller 3.3 -> 6.5 M/s. `jaxquad bench` sets them for its own
-# process (not `jaxquad sweep`: its blocks of 1024 vehicles per device are above the threshold,
-# and it ran 9.4-9.6 M/s with them against 10.7-11.0 without); in Python, call
+# (1 KiB by default; XLA's cost analysis, one iteration) into one kernel, where it would
+# otherwise run the body's kernels one by one through its thunk executor, handing them
+# between threads. At 16 MiB the step loop of each of `batch_rollout`'s blocks qualifies, and
+# so does the loop over the blocks (a device's whole forward rollout is then one kernel on one
+# thread); the reverse-mode loops of derivatives do not (compiled as one kernel they took 4x
+# longer to compile). Measured on the 2-core benchmark machine: RK4 forward at N = 1000
+# 15-18 -> 39-48 M vehicle-steps/s (with blocks of 64), at N = 100 000 53 M/s; closed loop with
+# the SE(3) controller 3.3 -> 5.5-6.5 M/s; 2 CPU devices 1.7-1.8x one at N = 1000 (1.3x at
+# 4 MiB, where the loop over the blocks ran through the executor); the default sweep (8192
+# vehicles, blocks of 1024 per device) 8.5-13.3 -> 9.6-14.0 M/s in five alternations.
+# `jaxquad bench` and `jaxquad sweep` set them for their own process; in Python, call
 # `use_xla_flags()` before JAX starts.
-XLA_FLAGS = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=4194304"
+XLA_FLAGS = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=16777216"
 _SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
 
 

@@ -370,9 +370,10 @@ print(json.dumps({"small_calls": text.count('xla_cpu_small_call="true"'),
 
 def test_xla_flags_compile_each_blocks_step_loop_into_one_kernel(tmp_path):
     """With jaxquad.XLA_FLAGS (set by use_xla_flags before JAX starts, in a fresh process),
-    XLA compiles the step loop of each block into one kernel (a loop tagged
-    xla_cpu_small_call, which it does not do without them), batch_rollout runs blocks of 64
-    vehicles, and the final states agree with those computed without the flags."""
+    XLA compiles the step loop of each block, and the loop over the blocks, into one kernel
+    each (loops tagged xla_cpu_small_call, which it does not do without them), batch_rollout
+    runs blocks of 64 vehicles, and the final states agree with those computed without the
+    flags."""
     import json
     import os
     import subprocess
@@ -397,7 +398,7 @@ def test_xla_flags_compile_each_blocks_step_loop_into_one_kernel(tmp_path):
     on, got = child("flags")
     off, ref = child("none")
     assert (on["chunk"], off["chunk"]) == (64, 256)
-    assert on["small_calls"] > off["small_calls"]
+    assert on["small_calls"] >= off["small_calls"] + 2  # 130 vehicles: 3 blocks
     assert float(np.max(np.abs(got[2][:, :3]))) > 1e-2  # the vehicles turned (quat x, y, z)
     for a, b in zip(got, ref, strict=True):
         np.testing.assert_allclose(a, b, rtol=2e-5, atol=2e-5)
