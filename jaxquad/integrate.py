@@ -383,6 +383,17 @@ def _differentiated_by_split(
     return _with_derivatives_of(fn, split)
 
 
+def _widen(x: Array, n: int) -> Array:
+    """x (..., 1) as (..., n), as the outer product of its entries with n ones: XLA computes
+    it as a broadcast, and its transpose, the sum over the n vehicles, as one matrix-vector
+    product (a broadcast transposes to a reduction per parameter leaf, which XLA:CPU ran at a
+    tenth of the speed of its other kernels: the gradient of 1000 vehicles x 500 steps
+    1.3-1.7 -> 1.9-2.1 M vehicle-steps/s in A/Bs, compile 4.5 -> 6.5 s)."""
+    if x.shape[-1] == n:
+        return x
+    return (x.reshape(-1, 1) @ jnp.ones((1, n), x.dtype)).reshape(x.shape[:-1] + (n,))
+
+
 def _save_every(save: str | int, steps: int) -> int:
     if save == "all":
         return 1
@@ -437,9 +448,7 @@ def _scan_rollout(
         # shared parameter then sums over the vehicles once, where each use of a (..., 1)
         # parameter would transpose to a sum of its own.
         if vehicles is not None:
-            params, inv_inertia = jax.tree.map(
-                lambda x: jnp.broadcast_to(x, x.shape[:-1] + (vehicles,)), (params, inv_inertia)
-            )
+            params, inv_inertia = jax.tree.map(lambda x: _widen(x, vehicles), (params, inv_inertia))
         return advance(params, inv_inertia, state, fn, t, dt)
 
     # Every value a step uses is an argument (see `_differentiated_by_split`).
