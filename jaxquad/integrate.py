@@ -388,7 +388,7 @@ def _widen(x: Array, n: int) -> Array:
     it as a broadcast, and its transpose, the sum over the n vehicles, as one matrix-vector
     product (a broadcast transposes to a reduction per parameter leaf, which XLA:CPU ran at a
     tenth of the speed of its other kernels: the gradient of 1000 vehicles x 500 steps
-    1.3-1.7 -> 1.9-2.1 M vehicle-steps/s in A/Bs, compile 4.5 -> 6.5 s)."""
+    1.3-1.7 -> 1.9-2.0 M vehicle-steps/s in A/Bs, compile 4.6-5.3 -> 6.4-7.3 s)."""
     if x.shape[-1] == n:
         return x
     return (x.reshape(-1, 1) @ jnp.ones((1, n), x.dtype)).reshape(x.shape[:-1] + (n,))
