@@ -102,7 +102,10 @@ class Trajectory:
 
     Subclasses define ``position(t) -> (3,)`` and, unless the heading stays zero,
     ``yaw(t) -> ()``, as smooth jax functions of a scalar time t (s), and a `duration` (s,
-    a field or a property: the motion runs over [0, duration]).
+    a field or a property: the motion runs over [0, duration]). A subclass of a trajectory
+    that changes its motion needs a field of its own: JAX compares dataclass pytree
+    structures by their fields, not their class, so a jit cache can take a subclass with its
+    parent's fields for the parent (when the two structures' hashes collide).
     """
 
     def position(self, t: Array) -> Array:

@@ -9,6 +9,7 @@ assignment's Euler-angle equations), stay on the reference circle.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import io
 import math
@@ -262,21 +263,29 @@ def test_inverse_dynamics_at_hover_is_hover_speed(name):
     assert not bool(inv.clipped) and not bool(inv.saturated)
 
 
+@dataclasses.dataclass(frozen=True)
 class _YawingCircle(trajectory.Circle):
-    """The circle with a heading that turns (yaw(t) = 0.7 sin(t)), to exercise the yaw terms."""
+    """The circle with a heading that turns (yaw(t) = amplitude sin(t)), to exercise the yaw
+    terms. The amplitude is a field of its own: JAX compares dataclass pytree structures by
+    their fields, not their class, so with Circle's fields alone a jit cache could take this
+    trajectory for a Circle (it did, when the two structures' hashes collided)."""
+
+    amplitude: jax.Array
 
     def yaw(self, t):
-        return 0.7 * jnp.sin(t)
+        return self.amplitude * jnp.sin(t)
 
 
 jax.tree_util.register_dataclass(
-    _YawingCircle, data_fields=["radius", "height", "center", "duration"], meta_fields=[]
+    _YawingCircle,
+    data_fields=["radius", "height", "center", "duration", "amplitude"],
+    meta_fields=[],
 )
 
 
 def _yawing(radius: float = RADIUS, duration: float = DURATION) -> _YawingCircle:
     c = jaxquad.circle(radius, HEIGHT, duration)
-    return _YawingCircle(c.radius, c.height, c.center, c.duration)
+    return _YawingCircle(c.radius, c.height, c.center, c.duration, jnp.asarray(0.7))
 
 
 @jax.jit
