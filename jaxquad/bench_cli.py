@@ -8,7 +8,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-from jaxquad.cli_options import integer, name_list, number
+from jaxquad.cli_options import integer, name_list, number, xla_flags_for_command
 from jaxquad.errors import UserError
 
 __all__ = ["add_bench_parser"]
@@ -156,10 +156,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     _check_output("--json", args.json, ".json")
     _check_output("--plot", args.plot, ".png")
     opts = _options(args)
-    from jaxquad.integrate import _jax_started, use_xla_flags
-
-    if not _jax_started():  # jaxquad.XLA_FLAGS for this process (a run from Python keeps its own)
-        use_xla_flags()
+    xla_flags_for_command()
     if args.plot is not None:
         from jaxquad.plots import _pyplot
 

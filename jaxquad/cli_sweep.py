@@ -7,7 +7,7 @@ import os
 import sys
 from pathlib import Path
 
-from jaxquad.cli_options import integer, number
+from jaxquad.cli_options import integer, number, xla_flags_for_command
 from jaxquad.errors import UserError
 
 __all__ = ["add_sweep_parser"]
@@ -163,10 +163,7 @@ def _cpu_devices(args: argparse.Namespace) -> None:
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     _cpu_devices(args)
-    from jaxquad.integrate import _jax_started, use_xla_flags
-
-    if not _jax_started():  # jaxquad.XLA_FLAGS for this process (a run from Python keeps its own)
-        use_xla_flags()
+    xla_flags_for_command()
     _initialize_distributed(args)
     import jax
 
