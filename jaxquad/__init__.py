@@ -6,7 +6,17 @@ The vehicle model comes first in every call::
     params = jaxquad.preset("seed004")
     state0 = jaxquad.hover_state(params)
     states = jaxquad.rollout(params, state0, commands, dt=1e-3)
+
+Importing jaxquad adds `jaxquad.XLA_FLAGS` to the XLA_FLAGS environment variable when JAX has
+not started yet (XLA:CPU then compiles each rollout's step loop into one kernel); set
+``JAXQUAD_XLA_FLAGS=0`` to leave XLA_FLAGS alone.
 """
+
+from jaxquad import _xla_flags
+
+_xla_flags.arrange()  # before anything can start JAX's backends
+
+# ruff: noqa: E402
 
 from jaxquad.dynamics import dynamics, hover_state, inverse_inertia
 from jaxquad.errors import UserError

@@ -140,9 +140,8 @@ def whole_steps(duration: float, dt: float) -> int:
 
 
 def xla_flags_for_command() -> None:
-    """`jaxquad.XLA_FLAGS` for a command's process, before JAX starts (a command run from
-    Python, where JAX has started, keeps the process's flags)."""
-    from jaxquad.integrate import _jax_started, use_xla_flags
+    """`jaxquad.XLA_FLAGS` for a command's process, before JAX starts, unless opted out (a
+    command run from Python, where JAX has started, keeps the process's flags)."""
+    from jaxquad import _xla_flags
 
-    if not _jax_started():
-        use_xla_flags()
+    _xla_flags.arrange()

@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
-import os
 import types
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -20,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.custom_derivatives import SymbolicZero
 
+from jaxquad import _xla_flags
 from jaxquad.dynamics import dynamics_with, inverse_inertia, wrench_depends_on_state
 from jaxquad.params import Params, leaf_ndims
 from jaxquad.policy import FunctionPolicy, Policy, as_policy
@@ -63,67 +63,11 @@ COMPILER_OPTIONS: Mapping[str, Any] = types.MappingProxyType(
     {"xla_cpu_use_fusion_emitters": False, "xla_cpu_prefer_vector_width": 512}
 )
 
-# XLA flags for the CPU, read from the XLA_FLAGS environment variable once, when JAX starts
-# its backends (unlike COMPILER_OPTIONS, they cannot be given to one jit). XLA:CPU compiles a
-# while loop whose body accesses fewer than `xla_cpu_small_while_loop_byte_threshold` bytes
-# (1 KiB by default; XLA's cost analysis, one iteration) into one kernel, where it would
-# otherwise run the body's kernels one by one through its thunk executor, handing them
-# between threads. At 16 MiB the step loop of each of `batch_rollout`'s blocks qualifies, and
-# so does the loop over the blocks (a device's whole forward rollout is then one kernel on one
-# thread), and so does the reverse-mode loop of a gradient (seen at 1000 vehicles x 100 and
-# x 500 steps; before the derivatives widened their parameters it did not). Measured on the
-# 2-core benchmark machine: RK4 forward at N = 1000 15-18 -> 39-48 M vehicle-steps/s (with
-# blocks of 64), at N = 100 000 53 M/s; closed loop with the SE(3) controller 3.3 -> 5.5-6.5
-# M/s; 2 CPU devices 1.7-1.8x one at N = 1000 (1.3x at 4 MiB, where the loop over the blocks
-# ran through the executor); the default sweep (8192 vehicles, blocks of 1024 per device)
-# 8.5-13.3 -> 9.6-14.0 M/s in five alternations.
-# `jaxquad bench` and `jaxquad sweep` set them for their own process; in Python, call
-# `use_xla_flags()` before JAX starts.
-XLA_FLAGS = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=16777216"
-_SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
-
-
-def _jax_started() -> bool:
-    from jax._src import xla_bridge
-
-    started = getattr(xla_bridge, "backends_are_initialized", None)
-    return bool(started()) if started is not None else True
-
-
-def use_xla_flags() -> str:
-    """Add `jaxquad.XLA_FLAGS` to the XLA_FLAGS environment variable, for XLA to read when
-    JAX starts its backends: call it before JAX runs anything. A small-loop threshold already
-    in XLA_FLAGS is kept (yours wins), as is every other flag there.
-
-    Returns the XLA_FLAGS it leaves. Raises RuntimeError when JAX has already started and the
-    flags are not in effect (XLA reads XLA_FLAGS once).
-    """
-    flags = os.environ.get("XLA_FLAGS", "")
-    if _SMALL_LOOP_OPTION in flags:
-        return flags
-    if _jax_started():
-        raise RuntimeError(
-            "jaxquad.use_xla_flags(): JAX has already started its backends, so XLA has read "
-            "XLA_FLAGS; call it before JAX runs anything, or start Python with "
-            f"XLA_FLAGS='{XLA_FLAGS}'"
-        )
-    os.environ["XLA_FLAGS"] = f"{flags} {XLA_FLAGS}".strip()
-    return os.environ["XLA_FLAGS"]
-
-
-def _small_loops() -> bool:
-    """Whether XLA_FLAGS raise XLA's small-loop threshold to a `batch_rollout` block's step
-    loop (about 0.6 MB for 128 vehicles; see `XLA_FLAGS`)."""
-    for flag in os.environ.get("XLA_FLAGS", "").split():
-        if flag.startswith("--xla_backend_extra_options="):
-            for item in flag.split("=", 1)[1].split(","):
-                key, _, value = item.partition("=")
-                if key.strip() == _SMALL_LOOP_OPTION:
-                    try:
-                        return int(value) >= 1 << 20
-                    except ValueError:
-                        return False
-    return False
+# XLA's CPU loop flags (arranged by ``import jaxquad``; see `jaxquad._xla_flags`).
+XLA_FLAGS = _xla_flags.XLA_FLAGS
+use_xla_flags = _xla_flags.use_xla_flags
+_jax_started = _xla_flags.jax_started
+_small_loops = _xla_flags.small_loops
 
 
 @dataclasses.dataclass(frozen=True)
@@ -629,6 +573,7 @@ def batch_rollout(
     t0: float | Array = 0.0,
     chunk: int | str | None = "auto",
     return_memory: bool = False,
+    mesh: jax.sharding.Mesh | None = None,
 ) -> State | EulerState | tuple[State | EulerState, Any]:
     """`rollout` for N vehicles at once.
 
@@ -638,20 +583,27 @@ def batch_rollout(
     ``jax.vmap(rollout)`` to rounding and carry the batch axis first (then time, for saved
     states).
 
-    Underneath, the step runs on a component-first layout (each state component a contiguous
-    row of vehicles), and batches larger than `chunk` vehicles run block after block so that
-    each block stays in cache (None: one block; "auto": `SMALL_LOOP_CHUNK` (64) when
-    `XLA_FLAGS` in the environment let XLA compile each block's step loop into one kernel,
-    `DEFAULT_CHUNK` (256) otherwise). Results do not depend on `chunk` beyond
-    rounding (the compiled code differs with the block's size; to reproduce results to the
-    last bit, keep the block size). Derivatives (reverse and forward mode) run in blocks of
-    at least `DERIVATIVE_CHUNK` vehicles, which reverse mode prefers, with the steps
-    recomputed from the stored state of each step; under differentiation the primal values
-    are those of the derivative blocks (equal to the forward blocks' to rounding).
+    Underneath, the step runs on a component-first layout (each state component a contiguous row
+    of vehicles), and batches larger than `chunk` vehicles run block after block so that each
+    block stays in cache (None: one block; "auto": `SMALL_LOOP_CHUNK` (64) when `XLA_FLAGS` in
+    the environment let XLA compile each block's step loop into one kernel, which ``import
+    jaxquad`` arranges, `DEFAULT_CHUNK` (256) otherwise). Results do not depend on `chunk`
+    beyond rounding (the compiled code differs with the block's size; to reproduce results to
+    the last bit, keep the block size). Derivatives (reverse and forward mode) run in blocks of
+    at least `DERIVATIVE_CHUNK` vehicles, which reverse mode prefers, with the steps recomputed
+    from the stored state of each step; under differentiation the primal values are those of the
+    derivative blocks (equal to the forward blocks' to rounding).
 
     With return_memory, returns ``(states, memory)``: the policy's memory after the last step,
     each leaf with the batch axis first (a policy can accumulate per-vehicle statistics of
     the whole flight in its memory; see `jaxquad.sweep`).
+
+    Several devices: with ``mesh=`` (a `jax.sharding.Mesh`), the vehicles are split over all
+    of the mesh's devices (`jax.shard_map` over the batch axis; N must be a multiple of the
+    mesh's size) and each device runs its share as one device would. Without it, a
+    `jax.sharding.Mesh` set with `jax.set_mesh` is used, and so is the mesh of a `state0`
+    placed with a `NamedSharding` whose first axis is split (an eager call). Results equal
+    one device's to rounding (each device's blocks hold fewer vehicles).
     """
     if isinstance(commands, Policy) or callable(commands):
         if steps is None:
@@ -664,19 +616,74 @@ def batch_rollout(
             raise ValueError(f"steps={steps} but commands has {n} steps")
         steps, policy = n, None
     _save_every(save, steps)
-    return _batch_rollout(
-        params,
-        state0,
-        cmd,
-        policy,
-        dt,
-        t0,
+    _xla_flags.warn_if_missing()
+    run = functools.partial(
+        _batch_rollout,
         method=method,
         save=save,
         steps=steps,
         chunk=_forward_chunk(chunk),
         memory=bool(return_memory),
     )
+    placed = _batch_mesh(mesh, state0)
+    if placed is not None:
+        run = _over_devices(run, *placed, params, state0, cmd, policy)
+    return run(params, state0, cmd, policy, dt, t0)
+
+
+def _batch_mesh(mesh: Any, state0: Any) -> tuple[Any, tuple[str, ...]] | None:
+    """(mesh, axis names) to split the vehicles over, or None for one device: the `mesh`
+    argument (all its axes), else the mesh in context (`jax.set_mesh`), else the mesh and
+    axes that split the first axis of an eager `state0`'s `NamedSharding`."""
+    if mesh is not None:
+        if not isinstance(mesh, (jax.sharding.Mesh, jax.sharding.AbstractMesh)):
+            raise TypeError(f"mesh must be a jax.sharding.Mesh, got {type(mesh).__name__}")
+        return (mesh, tuple(mesh.axis_names)) if mesh.size > 1 else None
+    context = jax.sharding.get_abstract_mesh()
+    if not context.empty and context.size > 1:
+        return context, tuple(context.axis_names)
+    leaf = jax.tree.leaves(state0)[0]
+    sharding = getattr(leaf, "sharding", None)
+    if isinstance(leaf, jax.core.Tracer) or not isinstance(sharding, jax.sharding.NamedSharding):
+        return None
+    first = sharding.spec[0] if len(sharding.spec) else None
+    if first is None or sharding.mesh.size == 1:
+        return None
+    axes = (first,) if isinstance(first, str) else tuple(first)
+    if int(np.prod([sharding.mesh.shape[a] for a in axes])) == 1:
+        return None
+    return sharding.mesh, axes
+
+
+def _over_devices(run, mesh, axes, params, state0, commands, policy):
+    """`run` under `jax.shard_map`: batched leaves split over `axes`, the rest replicated."""
+    from jax.sharding import PartitionSpec
+
+    split, whole = PartitionSpec(axes), PartitionSpec()
+    count = int(np.prod([mesh.shape[a] for a in axes]))
+    n = jax.tree.leaves(state0)[0].shape[0]
+    if n % count:
+        raise ValueError(
+            f"batch_rollout: {n} vehicles do not split evenly over the {count} devices of the "
+            "mesh (pad the batch to a multiple)"
+        )
+    axes_of = params_axes(params)
+    param_specs = Params(
+        **{k: split if getattr(axes_of, k) == 0 else whole for k in leaf_ndims()},
+        terms=params.terms,
+    )
+    in_specs = (param_specs, split, whole if commands is None else split, whole, whole, whole)
+    sharded = jax.shard_map(
+        run, mesh=mesh, in_specs=in_specs, out_specs=split, axis_names=set(axes), check_vma=False
+    )
+
+    def call(params, state0, commands, policy, dt, t0):
+        dtype = state0.pos.dtype
+        return sharded(
+            params, state0, commands, policy, jnp.asarray(dt, dtype), jnp.asarray(t0, dtype)
+        )
+
+    return call
 
 
 @dataclasses.dataclass(frozen=True)

@@ -242,7 +242,9 @@ def test_closed_loop_gradient_with_respect_to_a_gain_matches_finite_differences(
     # The finite differences as one gain sweep: the policy is a pytree, so vmap batches it.
     h = 1e-5
     swept = jax.vmap(loss)(jnp.array([1.0 + h, 1.0 - h, 1.0]))
-    np.testing.assert_allclose(swept[2], value, rtol=1e-12)
+    # Two compiled programs: the PD mixer commands a rotor to about zero speed (the square
+    # root of a rounding-sized w^2), which amplifies their rounding differences.
+    np.testing.assert_allclose(swept[2], value, rtol=1e-6)
     fd = float((swept[0] - swept[1]) / (2 * h))
     assert abs(float(grad)) > 1e-5
     np.testing.assert_allclose(float(grad), fd, rtol=1e-6)

@@ -345,9 +345,7 @@ def test_compiler_options_change_compile_time_only():
 
 _FLAGS_CHILD = """
 import json, sys
-import jaxquad as jq
-if sys.argv[1] == "flags":
-    jq.use_xla_flags()
+import jaxquad as jq  # arranges jaxquad.XLA_FLAGS unless JAXQUAD_XLA_FLAGS=0
 import jax, jax.numpy as jnp, numpy as np
 from jaxquad.integrate import _forward_chunk
 from jaxquad.bench import bench_vehicle
@@ -369,7 +367,7 @@ print(json.dumps({"small_calls": text.count('xla_cpu_small_call="true"'),
 
 
 def test_xla_flags_compile_each_blocks_step_loop_into_one_kernel(tmp_path):
-    """With jaxquad.XLA_FLAGS (set by use_xla_flags before JAX starts, in a fresh process),
+    """With jaxquad.XLA_FLAGS (set by `import jaxquad` before JAX starts, in a fresh process),
     XLA compiles the step loop of each block, and the loop over the blocks, into one kernel
     each (loops tagged xla_cpu_small_call, which it does not do without them), batch_rollout
     runs blocks of 64 vehicles, and the final states agree with those computed without the
@@ -380,7 +378,9 @@ def test_xla_flags_compile_each_blocks_step_loop_into_one_kernel(tmp_path):
     import sys
 
     def child(mode):
-        env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+        env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAXQUAD_XLA_FLAGS")}
+        if mode == "none":
+            env["JAXQUAD_XLA_FLAGS"] = "0"
         path = tmp_path / f"{mode}.npz"
         proc = subprocess.run(
             [sys.executable, "-c", _FLAGS_CHILD, mode, str(path)],
@@ -402,6 +402,76 @@ def test_xla_flags_compile_each_blocks_step_loop_into_one_kernel(tmp_path):
     assert float(np.max(np.abs(got[2][:, :3]))) > 1e-2  # the vehicles turned (quat x, y, z)
     for a, b in zip(got, ref, strict=True):
         np.testing.assert_allclose(a, b, rtol=2e-5, atol=2e-5)
+
+
+_THRESHOLD_2M = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=2097152"
+_IMPORT_CHILD = """
+import json, os, sys, warnings
+if sys.argv[1] == "jax-first":
+    import jax.numpy as jnp
+    jnp.ones(1).block_until_ready()  # JAX starts before jaxquad is imported
+import jax, jax.numpy as jnp
+import jaxquad as jq
+flags = os.environ.get("XLA_FLAGS", "")
+p = jq.preset("seed004")
+s0 = jax.tree.map(lambda x: jnp.stack([x, x]), jq.hover_state(p))
+w = jnp.full((2, 5, 4), float(jq.hover_speed(p)))
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    for _ in range(3):
+        jq.batch_rollout(p, s0, w, 1e-3, save="final")
+print(json.dumps({"flags": flags, "warnings": [str(w.message) for w in caught]}))
+"""
+
+
+@pytest.mark.parametrize(
+    ("mode", "env", "flags", "warns"),
+    [
+        ("plain", {}, [jq.XLA_FLAGS], False),
+        # the user's other flags are kept, their threshold wins
+        (
+            "plain",
+            {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"},
+            ["--xla_force_host_platform_device_count=2", jq.XLA_FLAGS],
+            False,
+        ),
+        (
+            "plain",
+            {"XLA_FLAGS": _THRESHOLD_2M},
+            [_THRESHOLD_2M],
+            False,
+        ),
+        ("plain", {"JAXQUAD_XLA_FLAGS": "0"}, [], False),
+        ("jax-first", {}, [], True),
+        ("jax-first", {"JAXQUAD_XLA_FLAGS": "off"}, [], False),
+    ],
+)
+def test_import_arranges_xla_flags_or_warns_once(mode, env, flags, warns):
+    """`import jaxquad` before JAX starts adds jaxquad.XLA_FLAGS (keeping the user's flags and
+    threshold) unless JAXQUAD_XLA_FLAGS=0; after JAX started, the first rollout warns once
+    with the line that fixes it."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    base = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAXQUAD_XLA_FLAGS")}
+    proc = subprocess.run(
+        [sys.executable, "-c", _IMPORT_CHILD, mode],
+        capture_output=True,
+        text=True,
+        env=base | env,
+        check=False,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["flags"].split() == flags
+    if warns:
+        assert len(out["warnings"]) == 1
+        assert "import jaxquad" in out["warnings"][0] and jq.XLA_FLAGS in out["warnings"][0]
+    else:
+        assert out["warnings"] == []
 
 
 def test_use_xla_flags_keeps_a_threshold_and_refuses_once_jax_started(monkeypatch):
@@ -687,3 +757,87 @@ def test_a_vehicles_result_does_not_depend_on_its_place_in_the_batch(closed_loop
     whole, rest = run(0), run(1)
     for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(rest), strict=True):
         np.testing.assert_array_equal(np.asarray(a)[1:], np.asarray(b))
+
+
+_MESH_CHILD = """
+import json
+import jax, jax.numpy as jnp, numpy as np
+jax.config.update("jax_enable_x64", True)
+import jaxquad as jq
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+n, steps = 40, 60
+p = jq.preset("crazyflie")
+batch = p.replace(mass=p.mass * (1 + 0.05 * jax.random.normal(jax.random.key(0), (n,))))
+s0 = jq.hover_state(batch)
+s0 = s0.replace(omega=jax.random.normal(jax.random.key(1), (n, 3)))
+w = jnp.full((n, steps, 4), float(jq.hover_speed(p)) * 1.02)
+mesh = Mesh(np.array(jax.devices()), ("v",))
+out = {"devices": len(jax.devices())}
+
+def gap(a, b):
+    return max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+one = jq.batch_rollout(batch, s0, w, 2e-3, save="final")
+split = jax.jit(lambda b, s, c: jq.batch_rollout(b, s, c, 2e-3, save="final", mesh=mesh))(batch, s0, w)
+out["mesh_gap"] = gap(one, split)
+out["mesh_sharded"] = len(split.pos.sharding.device_set)
+placed = NamedSharding(mesh, P("v"))
+eager = jq.batch_rollout(batch, jax.device_put(s0, placed), jax.device_put(w, placed), 2e-3, save="final")
+out["eager_gap"] = gap(one, eager)
+out["eager_sharded"] = len(eager.pos.sharding.device_set)
+with jax.set_mesh(mesh):
+    ctx = jax.jit(lambda b, s, c: jq.batch_rollout(b, s, c, 2e-3, save="final"))(batch, s0, w)
+out["context_gap"] = gap(one, ctx)
+policy = jq.sample_and_hold(jq.make_se3(p), 250.0)
+closed = jq.batch_rollout(batch, s0, policy, 2e-3, steps=steps, save=20)
+closed_split = jq.batch_rollout(batch, s0, policy, 2e-3, steps=steps, save=20, mesh=mesh)
+out["closed_gap"] = gap(closed, closed_split)
+out["moved"] = float(jnp.max(jnp.abs(closed.pos)))
+
+def loss(b, m):
+    f = jq.batch_rollout(b, s0, w, 2e-3, save="final", method="euler", mesh=m)
+    return jnp.sum(f.pos ** 2) + jnp.sum(f.omega ** 2)
+
+g1, g2 = jax.grad(loss)(batch, None), jax.grad(loss)(batch, mesh)
+out["grad_rel"] = max(float(jnp.max(jnp.abs(a - b)) / (jnp.max(jnp.abs(a)) + 1e-300))
+                      for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2)))
+out["grad_scale"] = float(jnp.max(jnp.abs(g1.mass)))
+try:
+    jq.batch_rollout(batch, jax.tree.map(lambda x: x[:39], s0), w[:39], 2e-3, mesh=mesh)
+    out["uneven"] = ""
+except ValueError as exc:
+    out["uneven"] = str(exc)
+print(json.dumps(out))
+"""
+
+
+def test_batch_rollout_over_several_devices_matches_one_device():
+    """On 2 CPU devices, `mesh=`, a `jax.set_mesh` context and an eager state0 placed with a
+    NamedSharding split the vehicles over both devices (outputs sharded), with the states of
+    one device to rounding, open and closed loop, and gradients to rounding; a batch that
+    does not split evenly is refused with a message."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    proc = subprocess.run(
+        [sys.executable, "-c", _MESH_CHILD],
+        capture_output=True,
+        text=True,
+        env=env,
+        check=False,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["devices"] == 2
+    assert out["mesh_sharded"] == 2 and out["eager_sharded"] == 2
+    for key in ("mesh_gap", "eager_gap", "context_gap", "closed_gap"):
+        assert out[key] < 1e-12, (key, out[key])
+    assert out["moved"] > 1e-3  # the closed loop did something
+    assert out["grad_scale"] > 0 and out["grad_rel"] < 1e-10
+    assert "40" not in out["uneven"] and "39 vehicles" in out["uneven"]
