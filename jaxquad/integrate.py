@@ -22,7 +22,7 @@ from jax.custom_derivatives import SymbolicZero
 from jaxquad import _xla_flags
 from jaxquad.dynamics import dynamics_with, inverse_inertia, wrench_depends_on_state
 from jaxquad.params import Params, leaf_ndims
-from jaxquad.policy import FunctionPolicy, Policy, as_policy
+from jaxquad.policy import Policy, as_policy
 from jaxquad.rotors import ROTOR_SCALARS, saturate
 from jaxquad.state import (
     EulerState,
@@ -302,15 +302,37 @@ def _with_derivatives_of(
     return wrapped
 
 
-def _holds_user_code(policy: Policy | None) -> bool:
-    """Whether a policy is, or holds, a plain function or a policy class from outside
-    jaxquad (code that may close over traced values instead of holding them as leaves)."""
-    if policy is None:
-        return False
-    if isinstance(policy, FunctionPolicy) or not type(policy).__module__.startswith("jaxquad."):
-        return True
-    inner = jax.tree.leaves(policy, is_leaf=lambda x: x is not policy and isinstance(x, Policy))
-    return any(_holds_user_code(x) for x in inner if isinstance(x, Policy))
+DERIVATIVES = ("auto", "recompute", "direct")
+
+
+def _derivative_rule(
+    derivative: str, policy: Policy | None, state0: Any, t0: Any, dt: Any, batched: bool
+) -> str:
+    """The derivative strategy of a rollout: "recompute" (jaxquad's rule, see `rollout`) or
+    "direct"; "auto" is "direct" only for a policy that closes over traced values (which a
+    custom rule cannot see), found by tracing the policy once for one vehicle."""
+    if derivative not in DERIVATIVES:
+        raise ValueError(f"derivative must be one of {', '.join(DERIVATIVES)}, got {derivative!r}")
+    if policy is None:  # commands: nothing to close over
+        return "recompute" if derivative == "auto" else derivative
+    if derivative == "direct":
+        return derivative
+    one = jax.tree.map(lambda x: x[0], state0) if batched else state0
+    dtype = one.pos.dtype
+
+    def run(policy, state, t, h):
+        memory = policy.update(policy.init(state, t), t, state, h)
+        return policy(memory, t, state)
+
+    _, hoisted = jax.closure_convert(
+        run, policy, one, jnp.asarray(t0, dtype), jnp.asarray(dt, dtype)
+    )
+    if hoisted and derivative == "recompute":
+        raise ValueError(
+            "derivative='recompute': the policy closes over traced values, which this rule "
+            "cannot see; use derivative='auto' or 'direct', or hold them as Policy pytree leaves"
+        )
+    return "direct" if hoisted else "recompute"
 
 
 def _differentiated_by_split(
@@ -377,6 +399,7 @@ def _scan_rollout(
     save: str | int,
     steps: int,
     memory: bool = False,
+    derivative: str = "recompute",
     packed: bool = False,
     vehicles: int | None = None,
 ) -> Any:
@@ -443,16 +466,10 @@ def _scan_rollout(
         xs = (jnp.arange(steps), commands)
 
     step_of = step_with(advance)
-    step = _differentiated_by_split(step_of, step_with(advance_derivative))
-    if _holds_user_code(policy):
-        # A user's function may close over values being differentiated, which a custom
-        # derivative rule cannot see: then differentiate the plain step.
-        first = jax.tree.map(lambda x: x[0], xs)
-        _, hoisted = jax.closure_convert(
-            step_of, params, inv_inertia, policy, dt, t0, carry0, first
-        )
-        if hoisted:
-            step = step_of
+    if derivative == "direct":
+        step = step_of
+    else:
+        step = _differentiated_by_split(step_of, step_with(advance_derivative))
     # Reverse mode stores the state of each step and recomputes the step's intermediate
     # values (far fewer stored arrays, and the recomputation is cheap beside the transpose).
     one_step = jax.checkpoint(step)
@@ -474,7 +491,9 @@ def _scan_rollout(
     return (out, memory_final) if memory else out
 
 
-_rollout = jax.jit(_scan_rollout, static_argnames=("method", "save", "steps", "memory"))
+_rollout = jax.jit(
+    _scan_rollout, static_argnames=("method", "save", "steps", "memory", "derivative")
+)
 
 
 def rollout(
@@ -488,6 +507,7 @@ def rollout(
     steps: int | None = None,
     t0: float | Array = 0.0,
     return_memory: bool = False,
+    derivative: str = "auto",
 ) -> State | EulerState | tuple[State | EulerState, Any]:
     """Integrate one vehicle over a sequence of steps (jitted, `lax.scan`).
 
@@ -504,6 +524,15 @@ def rollout(
       t0: time of `state0`, s.
       return_memory: also return the policy's memory after the last step (`()` for
         commands or a memoryless function): ``states, memory = rollout(...)``.
+      derivative: how `jax.grad`, `jax.jvp` and the rest differentiate the rollout.
+        "recompute": jaxquad's rule, each step recomputed from its stored state in the
+        reverse pass and its derivative code traced in a form that transposes to few large
+        kernels; it sees only values that are leaves of params, state0, commands or the
+        policy pytree. "direct": JAX differentiates the forward step as written (each step
+        checkpointed), correct also for a function that closes over values being
+        differentiated, and slower. "auto" (default): "recompute", unless the policy closes
+        over traced values (found by tracing it once), then "direct"; "recompute" refuses
+        such a policy.
 
     Returns:
       The saved states. A vehicle whose state becomes non-finite keeps integrating to NaN;
@@ -531,6 +560,7 @@ def rollout(
         save=save,
         steps=steps,
         memory=bool(return_memory),
+        derivative=_derivative_rule(derivative, policy, state0, t0, dt, batched=False),
     )
 
 
@@ -573,6 +603,7 @@ def batch_rollout(
     t0: float | Array = 0.0,
     chunk: int | str | None = "auto",
     return_memory: bool = False,
+    derivative: str = "auto",
     mesh: jax.sharding.Mesh | None = None,
 ) -> State | EulerState | tuple[State | EulerState, Any]:
     """`rollout` for N vehicles at once.
@@ -593,6 +624,8 @@ def batch_rollout(
     at least `DERIVATIVE_CHUNK` vehicles, which reverse mode prefers, with the steps recomputed
     from the stored state of each step; under differentiation the primal values are those of the
     derivative blocks (equal to the forward blocks' to rounding).
+
+    `derivative` is that of `rollout` ("auto", "recompute" or "direct").
 
     With return_memory, returns ``(states, memory)``: the policy's memory after the last step,
     each leaf with the batch axis first (a policy can accumulate per-vehicle statistics of
@@ -624,6 +657,7 @@ def batch_rollout(
         steps=steps,
         chunk=_forward_chunk(chunk),
         memory=bool(return_memory),
+        derivative=_derivative_rule(derivative, policy, state0, t0, dt, batched=True),
     )
     placed = _batch_mesh(mesh, state0)
     if placed is not None:
@@ -724,10 +758,11 @@ def _to_batch_last(params: Params) -> Params:
 
 
 def _block_rollout(
-    params, state0, commands, policy, dt, t0, *, method, save, steps, memory, derivative
+    params, state0, commands, policy, dt, t0, *, method, save, steps, memory, derivative, rule
 ):
     """One block of vehicles in the component-first layout (leading batch axis in and out).
-    derivative: the block is traced for its derivatives (see `_batch_rollout`)."""
+    derivative: the block is traced for its derivatives (see `_batch_rollout`); rule: the
+    derivative strategy ("recompute" or "direct")."""
     # Inside the scan every array is component-first with the vehicles on the last axis, so
     # each component is a contiguous row of vehicles and the step vectorises across them.
     state = jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), state0)
@@ -746,6 +781,7 @@ def _block_rollout(
         save=save,
         steps=steps,
         memory=memory,
+        derivative=rule,
         # A command array with a wrench of the command alone: the wrench is the same at
         # every stage of a step and the plain step computes it once; otherwise the packed
         # step (measured faster in both cases). Derivatives take the plain step: the packed
@@ -763,10 +799,16 @@ def _block_rollout(
 DERIVATIVE_CHUNK = 4096
 
 
-@functools.partial(jax.jit, static_argnames=("method", "save", "steps", "chunk", "memory"))
-def _batch_rollout(params, state0, commands, policy, dt, t0, *, method, save, steps, chunk, memory):
-    run = functools.partial(_blocked_rollout, method=method, save=save, steps=steps, memory=memory)
-    if _holds_user_code(policy):  # (see _scan_rollout)
+@functools.partial(
+    jax.jit, static_argnames=("method", "save", "steps", "chunk", "memory", "derivative")
+)
+def _batch_rollout(
+    params, state0, commands, policy, dt, t0, *, method, save, steps, chunk, memory, derivative
+):
+    run = functools.partial(
+        _blocked_rollout, method=method, save=save, steps=steps, memory=memory, rule=derivative
+    )
+    if derivative == "direct":
         return run(params, state0, commands, policy, dt, t0, chunk=chunk)
     # The forward blocks are never differentiated themselves, so they may read the inputs
     # in place (see _blocked_rollout); derivatives run on blocks of their own.
@@ -789,6 +831,7 @@ def _blocked_rollout(
     steps,
     memory,
     chunk,
+    rule="recompute",
     in_place=False,
     derivative=False,
 ):
@@ -803,7 +846,13 @@ def _blocked_rollout(
     - otherwise: the inputs padded with copies of the last vehicle and cut into blocks.
     """
     run = functools.partial(
-        _block_rollout, method=method, save=save, steps=steps, memory=memory, derivative=derivative
+        _block_rollout,
+        method=method,
+        save=save,
+        steps=steps,
+        memory=memory,
+        derivative=derivative,
+        rule=rule,
     )
     n = jax.tree.leaves(state0)[0].shape[0]
     axes = params_axes(params)

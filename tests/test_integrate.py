@@ -650,6 +650,56 @@ def test_gradient_with_respect_to_a_value_a_command_function_closes_over():
     np.testing.assert_allclose(jax.grad(loss)(0.5), fd, rtol=1e-6)
 
 
+def test_derivative_strategy_is_an_option_and_auto_finds_closed_over_values():
+    """derivative="recompute" and "direct" give the same gradient for a policy pytree; "auto"
+    picks "direct" exactly when the policy closes over a traced value, and "recompute" refuses
+    such a function (the custom rule cannot see the value)."""
+    from jaxquad.integrate import _derivative_rule
+
+    p = jq.preset("seed004")
+    s0 = jq.hover_state(p).replace(omega=jnp.array([0.3, -0.2, 0.1]))
+    policy = jq.make_pd_hover(p)
+    assert _derivative_rule("auto", policy, s0, 0.0, 1e-3, batched=False) == "recompute"
+    assert _derivative_rule("auto", None, s0, 0.0, 1e-3, batched=False) == "recompute"
+    seen = []
+
+    def gain_loss(scale, rule):
+        tuned = policy.replace(kp_att=policy.kp_att * scale)
+        out = jq.rollout(p, s0, tuned, 2e-3, steps=60, method="euler", derivative=rule)
+        return jnp.sum(out.omega**2)
+
+    g = {rule: jax.grad(gain_loss)(1.0, rule) for rule in ("recompute", "direct", "auto")}
+    assert abs(float(g["direct"])) > 1e-6
+    np.testing.assert_allclose(g["recompute"], g["direct"], rtol=1e-9)
+    np.testing.assert_allclose(g["auto"], g["direct"], rtol=1e-9)
+
+    def closure_loss(theta, rule):
+        def fn(t, s):
+            return s0.rotor_speed + theta * jnp.array([1.0, -1.0, 1.0, -1.0])
+
+        seen.append(_derivative_rule("auto", jq.as_policy(fn), s0, 0.0, 1e-3, batched=False))
+        out = jq.rollout(p, s0, fn, 1e-3, steps=40, method="euler", derivative=rule)
+        return jnp.sum(out.omega**2)
+
+    direct = jax.grad(closure_loss)(0.5, "direct")
+    auto = jax.grad(closure_loss)(0.5, "auto")
+    assert seen == ["direct"] * 2
+    np.testing.assert_allclose(auto, direct, rtol=1e-12)
+    assert abs(float(direct)) > 1e-3
+    with pytest.raises(ValueError, match="closes over traced values"):
+        jax.grad(closure_loss)(0.5, "recompute")
+    for fn in (jq.rollout, jq.batch_rollout):
+        with pytest.raises(ValueError, match="derivative must be one of auto, recompute"):
+            fn(
+                p,
+                s0 if fn is jq.rollout else jax.tree.map(lambda x: x[None], s0),
+                policy,
+                1e-3,
+                steps=2,
+                derivative="adjoint",
+            )
+
+
 def test_unstack_splits_and_indexes_to_the_same_values_and_gradients():
     from jaxquad.state import quat_to_matrix, split_components, splitting_components
 
@@ -776,14 +826,17 @@ mesh = Mesh(np.array(jax.devices()), ("v",))
 out = {"devices": len(jax.devices())}
 
 def gap(a, b):
-    return max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    pairs = zip(jax.tree.leaves(a), jax.tree.leaves(b))
+    return max(float(jnp.max(jnp.abs(x - y))) for x, y in pairs)
 
 one = jq.batch_rollout(batch, s0, w, 2e-3, save="final")
-split = jax.jit(lambda b, s, c: jq.batch_rollout(b, s, c, 2e-3, save="final", mesh=mesh))(batch, s0, w)
+fly = jax.jit(lambda b, s, c: jq.batch_rollout(b, s, c, 2e-3, save="final", mesh=mesh))
+split = fly(batch, s0, w)
 out["mesh_gap"] = gap(one, split)
 out["mesh_sharded"] = len(split.pos.sharding.device_set)
 placed = NamedSharding(mesh, P("v"))
-eager = jq.batch_rollout(batch, jax.device_put(s0, placed), jax.device_put(w, placed), 2e-3, save="final")
+s_placed, w_placed = jax.device_put(s0, placed), jax.device_put(w, placed)
+eager = jq.batch_rollout(batch, s_placed, w_placed, 2e-3, save="final")
 out["eager_gap"] = gap(one, eager)
 out["eager_sharded"] = len(eager.pos.sharding.device_set)
 with jax.set_mesh(mesh):

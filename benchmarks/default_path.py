@@ -1,0 +1,229 @@
+"""What a user gets: jaxquad's cases on the default path (``import jaxquad``, nothing set up)
+against the same code with XLA's default flags (``JAXQUAD_XLA_FLAGS=0``), with the peer in
+the same run.
+
+Each mode runs in a child process of its own (XLA reads its flags once per process). RK4,
+float32, N = 1000 unless said; compiled apart from the timed runs, `block_until_ready`, the
+median of several runs; M vehicle-steps/s.
+
+- seed004 (motor lag), open loop, dt 1 ms, 1000 steps; also N = 2000 and N = 100 000;
+- the crazyflie preset (motor lag, rotor drag, saturation), open loop, dt 2 ms, 1000 steps,
+  against crazyflow 0.4.0's RK4 with the same parameters (its model has no rotor drag);
+- the crazyflie preset under SE(3) sampled and held at 500 Hz, dt 2 ms, 1000 steps, against
+  crazyflow's attitude mode at 500 Hz (its own controller);
+- the gradient of a 500-step loss over 1000 seed004 vehicles with per-vehicle mass;
+- the batch over 2 CPU devices (a child with ``--xla_force_host_platform_device_count=2``):
+  one device, ``batch_rollout(..., mesh=mesh)`` and a `jax.jit` following NamedSharding
+  inputs;
+- the README Quickstart's sweep (``jaxquad sweep --n 10000 --duration 5 --seed 0``): its
+  run.json.
+
+    python benchmarks/default_path.py [--repeats 5] [--json benchmarks/results-default-path.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+_COMMON = r"""
+import json, statistics, sys, time
+import jaxquad as jq
+import jax, jax.numpy as jnp, numpy as np
+from jaxquad import control
+
+REPEATS = int(sys.argv[2])
+out = {"xla_flags": __import__("os").environ.get("XLA_FLAGS", "")}
+
+
+def measure(name, fn, args, vehicle_steps, repeats=REPEATS):
+    start = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - start
+    jax.block_until_ready(compiled(*args))
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - t)
+    out[name] = {"rate": vehicle_steps / statistics.median(times) / 1e6, "compile_s": compile_s}
+    print(name, out[name], file=sys.stderr, flush=True)
+
+
+def batch(params, n, key=2):
+    s0 = jax.tree.map(lambda v: jnp.broadcast_to(v, (n,) + v.shape), jq.hover_state(params))
+    omega = 2.0 * jax.random.normal(jax.random.key(key), (n, 3), jnp.float32)
+    return s0.replace(omega=omega)
+"""
+
+_SINGLE = r"""
+seed = jq.preset("seed004", dtype=jnp.float32)
+for n in (1000, 2000, 100000):
+    s0 = batch(seed, n)
+    w = jnp.full((n, 1000, 4), float(jq.hover_speed(seed)) * 1.01, jnp.float32)
+    measure(f"seed004_open_{n}", lambda s, c: jq.batch_rollout(seed, s, c, 1e-3, save="final"),
+            (s0, w), n * 1000)
+    del w
+n = 1000
+cf = jq.preset("crazyflie", dtype=jnp.float32)
+s0 = batch(cf, n)
+w = jnp.full((n, 1000, 4), float(jq.hover_speed(cf)) * 1.01, jnp.float32)
+measure("crazyflie_open", lambda s, c: jq.batch_rollout(cf, s, c, 2e-3, save="final"), (s0, w),
+        n * 1000)
+se3 = control.sample_and_hold(control.make_controller("se3", cf), 500.0)
+measure("crazyflie_se3_500hz",
+        lambda s: jq.batch_rollout(cf, s, se3, 2e-3, steps=1000, save="final"), (s0,), n * 1000)
+per_vehicle = seed.replace(mass=jnp.full((n,), seed.mass))
+sg = batch(seed, n)
+wg = jnp.full((n, 500, 4), float(jq.hover_speed(seed)) * 1.01, jnp.float32)
+
+
+def loss(p, s, c):
+    f = jq.batch_rollout(p, s, c, 1e-3, save="final")
+    return jnp.sum(f.pos ** 2) + jnp.sum(f.omega ** 2)
+
+
+measure("gradient", jax.value_and_grad(loss), (per_vehicle, sg, wg), n * 500, repeats=3)
+
+try:
+    from jaxquad.bench import _crazyflow_sim
+    from crazyflow.control import Control
+    from crazyflow.sim import Sim
+    from crazyflow.sim.integration import Integrator
+
+    sim, rpm = _crazyflow_sim(cf, n, 2e-3, "rk4", jax.tree.map(np.asarray, s0))
+    sim.rotor_vel_control(jnp.asarray(np.asarray(w[:, 0])[:, None, :] * rpm))
+    data = sim.data
+    measure("crazyflow_rk4_open", lambda d: sim._step(d, n_steps=1000), (data,), n * 1000)
+    att = Sim(n_worlds=n, n_drones=1, control=Control.attitude, integrator=Integrator.rk4,
+              freq=500, attitude_freq=500, device="cpu")
+    att.attitude_control(jnp.zeros((n, 1, 4)).at[..., 3].set(0.3))
+    data = att.data
+    measure("crazyflow_attitude_500hz", lambda d: att._step(d, n_steps=1000), (data,), n * 1000)
+except ImportError as exc:
+    out["crazyflow_note"] = str(exc)
+print(json.dumps(out))
+"""
+
+_DEVICES = r"""
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+seed = jq.preset("seed004", dtype=jnp.float32)
+mesh = Mesh(np.array(jax.devices()), ("v",))
+place = NamedSharding(mesh, P("v"))
+for n in (1000, 10000):
+    s0 = batch(seed, n)
+    w = jnp.full((n, 1000, 4), float(jq.hover_speed(seed)) * 1.01, jnp.float32)
+    fly = lambda s, c: jq.batch_rollout(seed, s, c, 1e-3, save="final")  # noqa: E731
+    measure(f"one_device_{n}", fly, (s0, w), n * 1000)
+    measure(f"mesh_{n}", lambda s, c: jq.batch_rollout(seed, s, c, 1e-3, save="final", mesh=mesh),
+            (s0, w), n * 1000)
+    measure(f"jit_following_{n}", fly, (jax.device_put(s0, place), jax.device_put(w, place)),
+            n * 1000)
+print(json.dumps(out))
+"""
+
+
+def _child(code: str, mode: str, repeats: int, devices: int | None = None) -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAXQUAD_XLA_FLAGS")}
+    if mode == "off":
+        env["JAXQUAD_XLA_FLAGS"] = "0"
+    if devices:
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    proc = subprocess.run(
+        [sys.executable, "-c", _COMMON + code, mode, str(repeats)],
+        capture_output=True,
+        text=True,
+        env=env,
+        check=False,
+    )
+    if proc.returncode != 0:
+        raise SystemExit(f"benchmark child failed:\n{proc.stderr[-3000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _sweep(mode: str) -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAXQUAD_XLA_FLAGS")}
+    if mode == "off":
+        env["JAXQUAD_XLA_FLAGS"] = "0"
+    jaxquad = Path(sys.executable).with_name("jaxquad")
+    with tempfile.TemporaryDirectory() as tmp:
+        argv = [str(jaxquad), "sweep", "--n", "10000", "--duration", "5", "--seed", "0"]
+        start = time.perf_counter()
+        subprocess.run([*argv, "--out", f"{tmp}/s"], env=env, check=True, capture_output=True)
+        wall = time.perf_counter() - start
+        run = json.loads(Path(f"{tmp}/s/run.json").read_text())
+    return {"wall_s": wall, **{k: run.get(k) for k in ("vehicle_steps_per_s", "compile_s")}}
+
+
+def _cpu() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(line.split(":", 1)[1].strip() for line in f if "model name" in line)
+    except (OSError, StopIteration):
+        return "unknown"
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args(argv)
+    res = {"cpu": _cpu(), "date": time.strftime("%Y-%m-%d %H:%M"), "cores": os.cpu_count()}
+    res["default"] = _child(_SINGLE, "default", args.repeats)
+    res["off"] = _child(_SINGLE, "off", args.repeats)
+    res["devices"] = _child(_DEVICES, "default", args.repeats, devices=2)
+    res["sweep_default"] = _sweep("default")
+    res["sweep_off"] = _sweep("off")
+    d, o = res["default"], res["off"]
+
+    def rate(x, k):
+        return x[k]["rate"] if k in x else float("nan")
+
+    lines = [
+        "| case | default path M/s | JAXQUAD_XLA_FLAGS=0 M/s | peer in the same run M/s |",
+        "|---|---:|---:|---:|",
+    ]
+    for key, label, peer in (
+        ("seed004_open_1000", "seed004, open loop", None),
+        ("seed004_open_2000", "seed004, open loop, N = 2000", None),
+        ("seed004_open_100000", "seed004, open loop, N = 100 000", None),
+        ("crazyflie_open", "crazyflie preset, open loop, dt 2 ms", "crazyflow_rk4_open"),
+        ("crazyflie_se3_500hz", "crazyflie, SE(3) held at 500 Hz", "crazyflow_attitude_500hz"),
+        ("gradient", "gradient, 1000 x 500 steps, per-vehicle mass", None),
+    ):
+        p = ""
+        if peer and peer in d:
+            p = f"{rate(d, peer):.2f} ({rate(d, key) / rate(d, peer):.1f}x)"
+        lines.append(
+            f"| {label} (compile {d[key]['compile_s']:.2f} s) | {rate(d, key):.2f} | "
+            f"{rate(o, key):.2f} ({rate(d, key) / rate(o, key):.2f}x) | {p} |"
+        )
+    dev = res["devices"]
+    for n in (1000, 10000):
+        one = rate(dev, f"one_device_{n}")
+        lines.append(
+            f"| 2 CPU devices, N = {n}: one / mesh= / jit following NamedSharding | {one:.2f} | "
+            f"mesh= {rate(dev, f'mesh_{n}'):.2f} ({rate(dev, f'mesh_{n}') / one:.2f}x) | "
+            f"jit following {rate(dev, f'jit_following_{n}'):.2f} "
+            f"({rate(dev, f'jit_following_{n}') / one:.2f}x) |"
+        )
+    sd, so = res["sweep_default"], res["sweep_off"]
+    lines.append(
+        f"| Quickstart sweep (run.json; compile s) | {sd['vehicle_steps_per_s'] / 1e6:.2f} "
+        f"({sd['compile_s']:.2f} s) | {so['vehicle_steps_per_s'] / 1e6:.2f} "
+        f"({so['compile_s']:.2f} s) | |"
+    )
+    lines.append(f"\nCPU: {res['cpu']}, {res['cores']} cores; {res['date']}")
+    print("\n".join(lines))
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()
