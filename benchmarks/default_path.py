@@ -13,8 +13,8 @@ median of several runs; M vehicle-steps/s.
   crazyflow's attitude mode at 500 Hz (its own controller);
 - the gradient of a 500-step loss over 1000 seed004 vehicles with per-vehicle mass;
 - the batch over 2 CPU devices (a child with ``--xla_force_host_platform_device_count=2``):
-  one device, ``batch_rollout(..., mesh=mesh)`` and a `jax.jit` following NamedSharding
-  inputs;
+  one device, and inputs placed with a NamedSharding given to ``batch_rollout(...,
+  mesh=mesh)`` and to a plain `jax.jit` that follows their sharding;
 - the README Quickstart's sweep (``jaxquad sweep --n 10000 --duration 5 --seed 0``): its
   run.json.
 
@@ -121,16 +121,17 @@ for n in (1000, 10000):
     w = jnp.full((n, 1000, 4), float(jq.hover_speed(seed)) * 1.01, jnp.float32)
     fly = lambda s, c: jq.batch_rollout(seed, s, c, 1e-3, save="final")  # noqa: E731
     measure(f"one_device_{n}", fly, (s0, w), n * 1000)
+    placed = (jax.device_put(s0, place), jax.device_put(w, place))  # as a user places them
     measure(f"mesh_{n}", lambda s, c: jq.batch_rollout(seed, s, c, 1e-3, save="final", mesh=mesh),
-            (s0, w), n * 1000)
-    measure(f"jit_following_{n}", fly, (jax.device_put(s0, place), jax.device_put(w, place)),
-            n * 1000)
+            placed, n * 1000)
+    measure(f"jit_following_{n}", fly, placed, n * 1000)
 print(json.dumps(out))
 """
 
 
 def _child(code: str, mode: str, repeats: int, devices: int | None = None) -> dict:
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAXQUAD_XLA_FLAGS")}
+    env["SCIPY_ARRAY_API"] = "1"  # crazyflow refuses to import after SciPy without it
     if mode == "off":
         env["JAXQUAD_XLA_FLAGS"] = "0"
     if devices:
