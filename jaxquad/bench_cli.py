@@ -8,7 +8,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-from jaxquad.cli_options import integer, name_list, number, xla_flags_for_command
+from jaxquad.cli_options import integer, name_list, number
 from jaxquad.errors import UserError
 
 __all__ = ["add_bench_parser"]
@@ -33,7 +33,8 @@ def add_bench_parser(sub) -> None:
         help="measure rollout throughput against the number of vehicles, with baselines",
         description="Time jaxquad.batch_rollout (jit with jaxquad.COMPILER_OPTIONS, final "
         "state only; compiled apart, then the median of --repeats runs; the process runs with "
-        "jaxquad.XLA_FLAGS added to XLA_FLAGS, as do the baselines) on the seed004 "
+        "jaxquad.XLA_FLAGS added to XLA_FLAGS unless JAXQUAD_XLA_FLAGS=0, as do the baselines) "
+        "on the seed004 "
         "quadcopter against the batch size N, "
         "with compile time and memory per vehicle, and the baselines in the same run: a "
         "hand-written batch-last RK4 in NumPy and in JAX, scipy solve_ivp per vehicle, and, "
@@ -157,7 +158,6 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     _check_output("--json", args.json, ".json")
     _check_output("--plot", args.plot, ".png")
     opts = _options(args)
-    xla_flags_for_command()
     if args.plot is not None:
         from jaxquad.plots import _pyplot
 

@@ -23,7 +23,6 @@ __all__ = [
     "add_vehicle_options",
     "load_vehicle",
     "whole_steps",
-    "xla_flags_for_command",
 ]
 
 
@@ -137,11 +136,3 @@ def whole_steps(duration: float, dt: float) -> int:
     if abs(steps * dt - duration) > 1e-9 * duration:
         raise UserError(f"--duration {duration:g}: not a whole number of steps of --dt {dt:g}")
     return steps
-
-
-def xla_flags_for_command() -> None:
-    """`jaxquad.XLA_FLAGS` for a command's process, before JAX starts, unless opted out (a
-    command run from Python, where JAX has started, keeps the process's flags)."""
-    from jaxquad import _xla_flags
-
-    _xla_flags.arrange()

@@ -7,7 +7,7 @@ import os
 import sys
 from pathlib import Path
 
-from jaxquad.cli_options import integer, number, xla_flags_for_command
+from jaxquad.cli_options import integer, number
 from jaxquad.errors import UserError
 
 __all__ = ["add_sweep_parser"]
@@ -25,8 +25,8 @@ def add_sweep_parser(sub) -> None:
         "attitude, body rates and velocity, recovering to hover with a controller built for "
         "the nominal vehicle. Writes summary.json, vehicles.npz, study.toml (reproduces the "
         "study) and plots into --out, chunk by chunk (--resume finishes a killed sweep). "
-        "Without --config the embedded default study runs (see the README). The process runs "
-        "with jaxquad.XLA_FLAGS added to XLA_FLAGS.",
+        "Without --config the embedded default study runs (see docs/sweeps.md). The process runs "
+        "with jaxquad.XLA_FLAGS added to XLA_FLAGS (unless JAXQUAD_XLA_FLAGS=0).",
     )
     group = sweep.add_mutually_exclusive_group()
     group.add_argument(
@@ -162,8 +162,7 @@ def _cpu_devices(args: argparse.Namespace) -> None:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    _cpu_devices(args)
-    xla_flags_for_command()
+    _cpu_devices(args)  # jaxquad.XLA_FLAGS are already arranged by `import jaxquad`
     _initialize_distributed(args)
     import jax
 

@@ -74,8 +74,8 @@ def _rigid_body(
     else:
         # Thrust along +z_B alone: R F_B = R[:, 2] F_z, the same values as the full product
         # (whose other terms are products with zero). No barriers: XLA computes the three
-        # entries of R and the thrust where they are used (measured faster: 55 kernels per
-        # RK4 step against 63, seed004 with motor lag). v_body is unused without drag.
+        # entries of R and the thrust where they are used (fewer kernels per step, measured
+        # faster). v_body is unused without drag.
         force, torque = body_wrench(params, w, rmatvec(rot, state.vel), state.omega, keep)
         fz = unstack(force)[2]
         acc = each_component(

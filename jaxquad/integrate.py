@@ -52,13 +52,11 @@ CommandFn = Callable[[Array, Any], Array]
 # (``jax.jit(f, compiler_options=jaxquad.COMPILER_OPTIONS)``; JAX accepts compiler options on
 # the outermost jit only, so rollouts cannot carry them). jaxquad's own programs (the sweep,
 # identification, the benchmark) compile with them. Only XLA's CPU compiler reads them:
-# - XLA's elemental fusion emitters instead of its MLIR ones: compiling takes 25-40 % less
-#   time (RK4 forward at N = 1000: 1.31 -> 0.86 s; closed loop with the SE(3) controller: 2.06
-#   -> 1.61 s) and the kernels run as fast;
-# - 512-bit vectors where the CPU has them (AVX-512; XLA prefers 256 bits): RK4 forward
-#   8-20 % faster on this project's benchmark machine.
-# The states measured with them were bit-for-bit those of XLA's defaults. Read-only: copy it
-# to change it.
+# - XLA's elemental fusion emitters instead of its MLIR ones: rollouts compile in less time
+#   and their kernels run as fast;
+# - 512-bit vectors where the CPU has them (AVX-512; XLA prefers 256 bits): faster RK4.
+# Neither changes the states computed. Measurements: benchmarks/RESULTS.md, "Measurements
+# behind the code's choices". Read-only: copy it to change it.
 COMPILER_OPTIONS: Mapping[str, Any] = types.MappingProxyType(
     {"xla_cpu_use_fusion_emitters": False, "xla_cpu_prefer_vector_width": 512}
 )
@@ -66,8 +64,6 @@ COMPILER_OPTIONS: Mapping[str, Any] = types.MappingProxyType(
 # XLA's CPU loop flags (arranged by ``import jaxquad``; see `jaxquad._xla_flags`).
 XLA_FLAGS = _xla_flags.XLA_FLAGS
 use_xla_flags = _xla_flags.use_xla_flags
-_jax_started = _xla_flags.jax_started
-_small_loops = _xla_flags.small_loops
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,7 +114,7 @@ def _stage_derivative(
 ) -> State | EulerState:
     """`dynamics_with` as one jitted function, traced once for the stages of a step (they
     share their shapes) and inlined by XLA: the same kernels and values, with a quarter of
-    the tracing and less lowering for RK4 (measured: 0.20 -> 0.08 s tracing a batch rollout)."""
+    the tracing and less lowering for RK4 (benchmarks/RESULTS.md)."""
     return _stage_derivative_jit(params, inv_inertia, stage, command, keep, splitting_components())
 
 
@@ -353,9 +349,8 @@ def _differentiated_by_split(
 def _widen(x: Array, n: int) -> Array:
     """x (..., 1) as (..., n), as the outer product of its entries with n ones: XLA computes
     it as a broadcast, and its transpose, the sum over the n vehicles, as one matrix-vector
-    product (a broadcast transposes to a reduction per parameter leaf, which XLA:CPU ran at a
-    tenth of the speed of its other kernels: the gradient of 1000 vehicles x 500 steps
-    1.3-1.7 -> 1.9-2.0 M vehicle-steps/s in A/Bs, compile 4.6-5.3 -> 6.4-7.3 s)."""
+    product (a broadcast transposes to a reduction per parameter leaf, which XLA:CPU runs far
+    slower than its other kernels; benchmarks/RESULTS.md)."""
     if x.shape[-1] == n:
         return x
     return (x.reshape(-1, 1) @ jnp.ones((1, n), x.dtype)).reshape(x.shape[:-1] + (n,))
@@ -366,10 +361,7 @@ def _per_rotor(params: Params) -> Params:
     row per rotor: the force model applies them to per-rotor arrays, and a (N,) leaf
     broadcast across the rotors transposes to a reduction over them, which XLA:CPU computes
     without vectorising its fused kernel (`jaxquad.state.each_component`); the (R, N) leaf's
-    cotangent is summed over its rows by element-wise adds instead. The gradient of 1000
-    vehicles x 500 steps (RK4, float32), interleaved in one process: neither 2.6 M
-    vehicle-steps/s, `each_component` alone 3.2, this alone 3.3, both 3.7; with both, in
-    three alternations of processes, the best of 7 runs 2.3-2.6 -> 3.5 M/s."""
+    cotangent is summed over its rows by element-wise adds instead (benchmarks/RESULTS.md)."""
     rotors = params.rotor_directions.shape[0]
     rows = {k: jnp.concatenate([getattr(params, k)[None]] * rotors) for k in ROTOR_SCALARS}
     return params.replace(**rows, terms=params.terms)
@@ -571,11 +563,9 @@ def params_axes(params: Params) -> Params:
     return Params(**axes, terms=params.terms)
 
 
-# Forward blocks, measured on the CPU (seed004 with motor lag, RK4 float32, interleaved in one
-# process). With each block's step loop one kernel (`XLA_FLAGS`), small blocks that stay in
-# L1 win: N = 1000 64 -> 33, 128 -> 28-36, 256 -> 22-29 M/s; N = 10 000 33 / 28 / 25; N =
-# 100 000 31 / 27 / 24. Without, each kernel's dispatch costs the same for any block, and 256
-# wins: N = 1000 256 -> 18, 128 -> 16-17, 64 -> 13 M/s (512 -> 15-16 earlier).
+# Forward blocks: with each block's step loop one kernel (`XLA_FLAGS`), small blocks that
+# stay in L1 win; without, each kernel's dispatch costs the same for any block and larger
+# blocks win (benchmarks/RESULTS.md).
 DEFAULT_CHUNK = 256
 SMALL_LOOP_CHUNK = 64
 _LANES = 16  # float32 lanes of a 512-bit vector
@@ -588,7 +578,7 @@ def _forward_chunk(chunk: int | str | None) -> int | None:
         ):
             raise ValueError(f"chunk must be a positive integer, None or 'auto', got {chunk!r}")
         return None if chunk is None else int(chunk)
-    return SMALL_LOOP_CHUNK if _small_loops() else DEFAULT_CHUNK
+    return SMALL_LOOP_CHUNK if _xla_flags.small_loops() else DEFAULT_CHUNK
 
 
 def batch_rollout(
@@ -785,16 +775,14 @@ def _block_rollout(
         # A command array with a wrench of the command alone: the wrench is the same at
         # every stage of a step and the plain step computes it once; otherwise the packed
         # step (measured faster in both cases). Derivatives take the plain step: the packed
-        # one's concatenated stages transpose to slow kernels (the gradient of a 500-step
-        # rollout of 1000 vehicles ran 10-25 % faster and compiled in 20 % less time).
+        # one's concatenated stages transpose to slow kernels (benchmarks/RESULTS.md).
         packed=not derivative and (policy is not None or wrench_depends_on_state(params.terms)),
         vehicles=jax.tree.leaves(state0)[0].shape[0],
     )
     return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), out)
 
 
-# Reverse mode prefers wide blocks (measured on the CPU: N = 4096, 500 steps, blocks of
-# 512 -> 1.3 M/s, 4096 -> 1.6 M/s; N = 16 384: 1.2, 1.5), and storing each step's state
+# Reverse mode prefers wide blocks (benchmarks/RESULTS.md), and storing each step's state
 # costs the same memory whatever the blocks, so derivatives run in blocks of at least this.
 DERIVATIVE_CHUNK = 4096
 
@@ -840,8 +828,8 @@ def _blocked_rollout(
     then comes from the same compiled code whatever N):
     - in_place: block b reads vehicles min(b chunk, N - chunk) ... + chunk of the inputs with a
       dynamic slice (the last block repeats some vehicles of the one before it when chunk does
-      not divide N). No copy of the inputs, whose padding cost 30 % of the time at N = 100 000
-      (commands of 1.6 GB); a dynamic slice of a closed-over array transposes to an update of
+      not divide N). No copy of the inputs, whose padding is a large share of the time for
+      large N; a dynamic slice of a closed-over array transposes to an update of
       the whole array per block, so only for code that is not differentiated.
     - otherwise: the inputs padded with copies of the last vehicle and cut into blocks.
     """
@@ -868,8 +856,8 @@ def _blocked_rollout(
 
     if chunk is None or n <= chunk:
         # A block of 8 or more vehicles, not a multiple of the 16 float32 lanes of a 512-bit
-        # vector, is padded to one: its vector loops then need no remainder loop (with
-        # XLA_FLAGS, compile at N = 10 1.42 -> 1.19 s, at N = 40 1.02 -> 0.81 s, float32).
+        # vector, is padded to one: its vector loops then need no remainder loop, which
+        # compiles faster (benchmarks/RESULTS.md).
         width = -(-n // _LANES) * _LANES
         if chunk is None or n < _LANES // 2 or width == n or width > chunk:
             return run(params, state0, commands, policy, dt, t0)

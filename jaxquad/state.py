@@ -1,6 +1,6 @@
 """Vehicle state pytrees and rotation helpers.
 
-Conventions (see the README): world frame z up; body frame FLU; quaternions are body->world
+Conventions (see docs/conventions.md): world frame z up; body frame FLU; quaternions are body->world
 with the scalar last, ``(qx, qy, qz, qw)`` as in `scipy.spatial.transform.Rotation`; Euler
 angles are roll, pitch, yaw of the ZYX sequence, ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``.
 Every helper works on a single rotation; use `jax.vmap` for batches. The helpers used inside
@@ -131,9 +131,7 @@ def unstack(a: Array) -> tuple[Array, ...]:
     Within `split_components`, an array already taken apart in the same trace gives the
     same components again: its cotangent is then one concatenate of the summed cotangents
     of its components, where each split would transpose to a concatenate of its own, and
-    the whole-array sums of those ran in XLA:CPU's slowest kernels (the gradient of 1000
-    vehicles x 500 steps, RK4 float32, in two alternations of processes: 3.3-3.5 -> 4.4-4.5
-    M vehicle-steps/s, compile 5.9-7.1 -> 4.7-4.8 s).
+    the whole-array sums of those ran in XLA:CPU's slowest kernels (benchmarks/RESULTS.md).
     """
     if not splitting_components():
         a = jnp.asarray(a)

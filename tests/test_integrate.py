@@ -343,6 +343,27 @@ def test_compiler_options_change_compile_time_only():
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-300), got, ref)
 
 
+def _child_json(code: str, *argv: str, env: dict | None = None) -> dict:
+    """Run `code` in a fresh Python with XLA_FLAGS and JAXQUAD_XLA_FLAGS cleared (then `env`
+    added); returns the JSON object it prints last."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    clean = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAXQUAD_XLA_FLAGS")}
+    proc = subprocess.run(
+        [sys.executable, "-c", code, *argv],
+        capture_output=True,
+        text=True,
+        env=clean | (env or {}),
+        check=False,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
 _FLAGS_CHILD = """
 import json, sys
 import jaxquad as jq  # arranges jaxquad.XLA_FLAGS unless JAXQUAD_XLA_FLAGS=0
@@ -372,28 +393,14 @@ def test_xla_flags_compile_each_blocks_step_loop_into_one_kernel(tmp_path):
     each (loops tagged xla_cpu_small_call, which it does not do without them), batch_rollout
     runs blocks of 64 vehicles, and the final states agree with those computed without the
     flags."""
-    import json
-    import os
-    import subprocess
-    import sys
 
     def child(mode):
-        env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAXQUAD_XLA_FLAGS")}
-        if mode == "none":
-            env["JAXQUAD_XLA_FLAGS"] = "0"
         path = tmp_path / f"{mode}.npz"
-        proc = subprocess.run(
-            [sys.executable, "-c", _FLAGS_CHILD, mode, str(path)],
-            capture_output=True,
-            text=True,
-            env=env,
-            check=False,
-            timeout=300,
-        )
-        assert proc.returncode == 0, proc.stderr[-2000:]
+        env = {"JAXQUAD_XLA_FLAGS": "0"} if mode == "none" else {}
+        out = _child_json(_FLAGS_CHILD, mode, str(path), env=env)
         with np.load(path) as data:
             leaves = [data[k] for k in sorted(data.files, key=lambda k: int(k.split("_")[1]))]
-        return json.loads(proc.stdout.strip().splitlines()[-1]), leaves
+        return out, leaves
 
     on, got = child("flags")
     off, ref = child("none")
@@ -450,22 +457,7 @@ def test_import_arranges_xla_flags_or_warns_once(mode, env, flags, warns):
     """`import jaxquad` before JAX starts adds jaxquad.XLA_FLAGS (keeping the user's flags and
     threshold) unless JAXQUAD_XLA_FLAGS=0; after JAX started, the first rollout warns once
     with the line that fixes it."""
-    import json
-    import os
-    import subprocess
-    import sys
-
-    base = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAXQUAD_XLA_FLAGS")}
-    proc = subprocess.run(
-        [sys.executable, "-c", _IMPORT_CHILD, mode],
-        capture_output=True,
-        text=True,
-        env=base | env,
-        check=False,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    out = _child_json(_IMPORT_CHILD, mode, env=env)
     assert out["flags"].split() == flags
     if warns:
         assert len(out["warnings"]) == 1
@@ -870,27 +862,11 @@ def test_batch_rollout_over_several_devices_matches_one_device():
     NamedSharding split the vehicles over both devices (outputs sharded), with the states of
     one device to rounding, open and closed loop, and gradients to rounding; a batch that
     does not split evenly is refused with a message."""
-    import json
-    import os
-    import subprocess
-    import sys
-
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
-    proc = subprocess.run(
-        [sys.executable, "-c", _MESH_CHILD],
-        capture_output=True,
-        text=True,
-        env=env,
-        check=False,
-        timeout=600,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    out = _child_json(_MESH_CHILD, env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
     assert out["devices"] == 2
     assert out["mesh_sharded"] == 2 and out["eager_sharded"] == 2
     for key in ("mesh_gap", "eager_gap", "context_gap", "closed_gap"):
         assert out[key] < 1e-12, (key, out[key])
     assert out["moved"] > 1e-3  # the closed loop did something
     assert out["grad_scale"] > 0 and out["grad_rel"] < 1e-10
-    assert "40" not in out["uneven"] and "39 vehicles" in out["uneven"]
+    assert "39 vehicles" in out["uneven"] and "2 devices" in out["uneven"]
