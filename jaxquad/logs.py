@@ -1,8 +1,8 @@
 """Flight logs for system identification: reading, validating and writing them.
 
 A log is a table with one row per time sample, in the column names of the trajectory CSV
-(see the README): ``t`` and the rotor speeds ``w1..wR`` always; then positions and attitude
-(``x, y, z`` with ``qx, qy, qz, qw``, or with ``roll, pitch, yaw`` when there is no
+(see docs/identification.md): ``t`` and the rotor speeds ``w1..wR`` always; then positions and
+attitude (``x, y, z`` with ``qx, qy, qz, qw``, or with ``roll, pitch, yaw`` when there is no
 quaternion), velocities ``vx, vy, vz`` and body rates ``p, q, r`` where measured, and
 accelerometer columns ``ax, ay, az`` (specific force, body frame, m/s^2) where logged. A log
 needs either the pose columns or the IMU columns ``ax, ay, az, p, q, r``. Rotor speeds are a
@@ -256,7 +256,7 @@ def read_log(
     rotor_units: str = "rad/s",
     option: str = "",
 ) -> FlightLog:
-    """Read and validate a flight log (CSV or NPZ with the column names of the README).
+    """Read and validate a flight log (CSV or NPZ with the column names of docs/identification.md).
 
     Args:
       path: the file; `.npz` is read as one 1-D array per column, anything else as CSV.

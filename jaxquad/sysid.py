@@ -1113,7 +1113,7 @@ class FitResult:
     predictions: list[dict[str, np.ndarray]] = dataclasses.field(repr=False, default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
-        """The fit JSON of the README (every fitted key under its parameter-file name)."""
+        """The fit JSON of docs/identification.md (fitted keys under parameter-file names)."""
         p = params_to_dict(self.params)
         out: dict[str, Any] = {
             "k_thrust": p["k_thrust"],
