@@ -53,12 +53,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad._fast import _forward_chunk
 from jaxquad.dynamics import hover_state
 from jaxquad.integrate import (
     COMPILER_OPTIONS,
     TABLEAUS,
     Tableau,
-    _forward_chunk,
     batch_rollout,
 )
 from jaxquad.params import PRESETS, Params, Terms, params_from_dict

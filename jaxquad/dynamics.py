@@ -1,36 +1,47 @@
-"""Newton-Euler equations of a multirotor: the time derivative of the state.
+"""Newton-Euler equations of a multirotor: the time derivative of the state of one vehicle.
 
-Translational: m dv/dt = R(q) F_B - m g e_z (world frame).
+Translational: m dv/dt = R(q) (T e_z + F_B) - m g e_z (world frame), with the collective
+thrust T along the body z axis and the other body-frame forces F_B (drag).
 Rotational: J domega/dt = tau_B - omega x (J omega) (body frame).
 Attitude: dq/dt = q (x) (omega, 0) / 2, or, for `EulerState`, the ZYX Euler rates
-d(roll, pitch, yaw)/dt = W(roll, pitch) omega of the seed assignment's equations (1)-(2).
+d(roll, pitch, yaw)/dt = W(roll, pitch) omega (Luukkonen 2011, equations (1)-(2)).
+
+`dynamics` composes named stages, each a function of one vehicle: the rotation, the body
+velocity, the wrench (`jaxquad.rotors`), the accelerations and the attitude rate.
+`batch_rollout` composes the same stages in its fast layer (`jaxquad._fast`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any
-
 import jax
 import jax.numpy as jnp
 
-from jaxquad.params import Params, Terms
-from jaxquad.rotors import body_wrench, effective_rotor_speed, hover_speed, motor_derivative
+from jaxquad._components import unstack
+from jaxquad.params import Params
+from jaxquad.rotors import effective_rotor_speed, hover_speed, motor_derivative, wrench_parts
 from jaxquad.state import (
     EulerState,
     State,
+    column,
     cross,
-    each_component,
     euler_rate_matrix,
     euler_to_matrix,
     matvec,
     quat_derivative,
     quat_to_matrix,
     rmatvec,
-    unstack,
 )
 
-__all__ = ["dynamics", "hover_state", "inverse_inertia"]
+__all__ = [
+    "dynamics",
+    "hover_state",
+    "inverse_inertia",
+    "rotation",
+    "body_velocity",
+    "linear_acceleration",
+    "angular_acceleration",
+    "attitude_rate",
+]
 
 Array = jax.Array
 
@@ -45,74 +56,62 @@ def inverse_inertia(params: Params) -> Array:
     return inv.reshape(inertia.shape)
 
 
-def _same(x: Any) -> Any:
-    return x
+def rotation(state: State | EulerState) -> Array:
+    """(3, 3) body->world rotation matrix R of the state's attitude."""
+    if isinstance(state, EulerState):
+        return euler_to_matrix(state.euler)
+    return quat_to_matrix(state.quat)
 
 
-def wrench_depends_on_state(terms: Terms) -> bool:
-    """Whether the body wrench depends on the state (lagged rotor speeds, drag, gyroscopic
-    torque) and not on the command alone."""
-    return terms.motor_lag or terms.drag or terms.rotor_drag or terms.gyroscopic
+def body_velocity(rot: Array, vel: Array) -> Array:
+    """v_B = R^T v, the velocity in the body frame."""
+    return rmatvec(rot, vel)
 
 
-def _rigid_body(
-    params: Params,
-    inv_inertia: Array,
-    rot: Array,
-    state: State | EulerState,
-    command: Array,
-    keep: Callable[[Any], Any] = _same,
-) -> tuple[Array, Array, Array]:
-    """Acceleration (world), angular acceleration (body) and rotor acceleration."""
-    w = effective_rotor_speed(params, state.rotor_speed, command)
-    if params.terms.drag or params.terms.rotor_drag:
-        # The rotation, the body velocity and the wrench are each shared by several terms.
-        rot = keep(rot)
-        v_body = keep(rmatvec(rot, state.vel))
-        force, torque = keep(body_wrench(params, w, v_body, state.omega, keep))
-        acc = each_component(jnp.divide, matvec(rot, force), params.mass)
+def linear_acceleration(
+    params: Params, rot: Array, thrust: Array | None, force: Array | None
+) -> Array:
+    """dv/dt = R (T e_z + F_B) / m - g e_z, world frame, for the collective thrust T () along
+    z_B and the other body-frame forces F_B (3,). None for F_B: thrust alone, R[:, 2] T; None
+    for T: F_B is the whole body force."""
+    if force is None:
+        total = column(rot, 2) * thrust
     else:
-        # Thrust along +z_B alone: R F_B = R[:, 2] F_z, the same values as the full product
-        # (whose other terms are products with zero). No barriers: XLA computes the three
-        # entries of R and the thrust where they are used (fewer kernels per step, measured
-        # faster). v_body is unused without drag.
-        force, torque = body_wrench(params, w, rmatvec(rot, state.vel), state.omega, keep)
-        fz = unstack(force)[2]
-        acc = each_component(
-            jnp.divide, jnp.stack([unstack(row)[2] * fz for row in unstack(rot)]), params.mass
-        )
-    ax, ay, az = unstack(acc)
-    acc = jnp.stack([ax, ay, az - params.gravity])
-    omega = state.omega
-    gyro = cross(omega, matvec(params.inertia, omega))
-    omega_dot = matvec(inv_inertia, torque - gyro)
-    return acc, omega_dot, motor_derivative(params, state.rotor_speed, command)
+        if thrust is not None:
+            fx, fy, fz = unstack(force)
+            force = jnp.stack([fx, fy, fz + thrust])
+        total = matvec(rot, force)
+    ax, ay, az = unstack(total / params.mass)
+    return jnp.stack([ax, ay, az - params.gravity])
+
+
+def angular_acceleration(params: Params, inv_inertia: Array, torque: Array, omega: Array) -> Array:
+    """domega/dt = J^-1 (tau - omega x (J omega)), body frame."""
+    return matvec(inv_inertia, torque - cross(omega, matvec(params.inertia, omega)))
+
+
+def attitude_rate(state: State | EulerState) -> Array:
+    """dq/dt = q (x) (omega, 0) / 2, or d(roll, pitch, yaw)/dt = W omega for `EulerState`."""
+    if isinstance(state, EulerState):
+        return matvec(euler_rate_matrix(state.euler), state.omega)
+    return quat_derivative(state.quat, state.omega)
 
 
 def dynamics_with(
-    params: Params,
-    inv_inertia: Array,
-    state: State | EulerState,
-    command: Array,
-    keep: Callable[[Any], Any] = _same,
+    params: Params, inv_inertia: Array, state: State | EulerState, command: Array
 ) -> State | EulerState:
-    """`dynamics` with the inverse inertia supplied (computed once outside a rollout).
-
-    `keep` is applied to intermediate values that several components of the derivative
-    share (with drag: the rotation matrix, the body velocity and the body wrench):
-    `batch_rollout` passes `jax.lax.optimization_barrier`, so that XLA computes each once
-    per stage instead of fusing a copy into every component that uses it. Values are
-    unchanged.
-    """
-    if isinstance(state, EulerState):
-        rot = euler_to_matrix(state.euler)
-        acc, omega_dot, rotor_dot = _rigid_body(params, inv_inertia, rot, state, command, keep)
-        euler_dot = matvec(euler_rate_matrix(state.euler), state.omega)
-        return EulerState(state.vel, acc, euler_dot, omega_dot, rotor_dot)
-    rot = quat_to_matrix(state.quat)
-    acc, omega_dot, rotor_dot = _rigid_body(params, inv_inertia, rot, state, command, keep)
-    quat_dot = quat_derivative(state.quat, state.omega)
-    return State(state.vel, acc, quat_dot, omega_dot, rotor_dot)
+    """`dynamics` with the inverse inertia supplied (computed once outside a rollout)."""
+    w = effective_rotor_speed(params, state.rotor_speed, command)
+    rot = rotation(state)
+    v_body = body_velocity(rot, state.vel)
+    thrust, force, torque = wrench_parts(params, w, v_body, state.omega)
+    return type(state)(
+        state.vel,
+        linear_acceleration(params, rot, thrust, force),
+        attitude_rate(state),
+        angular_acceleration(params, inv_inertia, torque, state.omega),
+        motor_derivative(params, state.rotor_speed, command),
+    )
 
 
 def dynamics(params: Params, state: State | EulerState, command: Array) -> State | EulerState:

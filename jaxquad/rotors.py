@@ -8,19 +8,17 @@ batch axes (`w` (R, N), vectors (3, N)) and parameter leaves broadcast against t
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any
-
 import jax
 import jax.numpy as jnp
 
+from jaxquad._components import unstack
 from jaxquad.params import Params
-from jaxquad.state import each_component, unstack
 
 __all__ = [
     "saturate",
     "effective_rotor_speed",
     "motor_derivative",
+    "wrench_parts",
     "body_wrench",
     "allocation_matrix",
     "hover_speed",
@@ -28,16 +26,12 @@ __all__ = [
 
 Array = jax.Array
 
-# Scalar leaves that the force model applies only to per-rotor arrays ((R, ...): rotor
-# speeds, commands, thrusts). `batch_rollout`'s derivatives widen them to (R, N).
-ROTOR_SCALARS = ("k_thrust", "motor_tau", "rotor_speed_min", "rotor_speed_max")
-
 
 def saturate(params: Params, command: Array) -> Array:
     """Clip (R,) rotor speed commands to [rotor_speed_min, rotor_speed_max] (if enabled)."""
     if not params.terms.saturation:
         return command
-    return each_component(jnp.clip, command, params.rotor_speed_min, params.rotor_speed_max)
+    return jnp.clip(command, params.rotor_speed_min, params.rotor_speed_max)
 
 
 def effective_rotor_speed(params: Params, rotor_speed: Array, command: Array) -> Array:
@@ -51,20 +45,12 @@ def motor_derivative(params: Params, rotor_speed: Array, command: Array) -> Arra
     """d(rotor_speed)/dt = (sat(command) - rotor_speed) / motor_tau; zero for instant rotors."""
     if not params.terms.motor_lag:
         return jnp.zeros_like(rotor_speed)
-    return each_component(jnp.divide, saturate(params, command) - rotor_speed, params.motor_tau)
+    return (saturate(params, command) - rotor_speed) / params.motor_tau
 
 
-def _rotor_sum(x: Array, unrolled: bool) -> Array:
-    """sum_i x_i over the rotor (first) axis.
-
-    unrolled (static): written out rotor by rotor, so that the sum is element-wise arithmetic
-    that XLA fuses with its neighbours. That is what the rotor speeds of a lagged motor want,
-    which change at every integrator stage. Otherwise a reduction, which XLA computes once
-    and shares wherever the rotor speeds are the same (a held command at every stage).
-    Measured on the CPU with `batch_rollout`; the values agree to rounding.
-    """
-    if not unrolled:
-        return jnp.sum(x, axis=0)
+def _rotor_sum(x: Array) -> Array:
+    """sum_i x_i over the rotor (first) axis, written out rotor by rotor (element-wise
+    arithmetic that XLA fuses with its neighbours)."""
     parts = unstack(x)
     total = parts[0]
     for part in parts[1:]:
@@ -72,28 +58,68 @@ def _rotor_sum(x: Array, unrolled: bool) -> Array:
     return total
 
 
-def _balanced_dot(arm: Array, value: Array, unrolled: bool) -> Array:
+def _balanced_dot(arm: Array, value: Array) -> Array:
     """sum_i arm_i value_i, as (positive part) - (negative part).
 
     Mirror-symmetric terms then cancel exactly even when the compiler fuses multiply-adds,
     so a symmetric vehicle at hover feels exactly zero torque.
     """
-    positive = _rotor_sum(jnp.maximum(arm, 0.0) * value, unrolled)
-    negative = _rotor_sum(jnp.maximum(-arm, 0.0) * value, unrolled)
+    positive = _rotor_sum(jnp.maximum(arm, 0.0) * value)
+    negative = _rotor_sum(jnp.maximum(-arm, 0.0) * value)
     return positive - negative
 
 
-def _same(x: Any) -> Any:
-    return x
+def aerodynamic_terms(params: Params) -> bool:
+    """Whether the force model has forces other than thrust (body or rotor drag)."""
+    return params.terms.drag or params.terms.rotor_drag
 
 
-def body_wrench(
-    params: Params,
-    w: Array,
-    v_body: Array,
-    omega: Array,
-    keep: Callable[[Any], Any] = _same,
-) -> tuple[Array, Array]:
+def wrench_parts(
+    params: Params, w: Array, v_body: Array, omega: Array
+) -> tuple[Array, Array | None, Array]:
+    """(thrust, force, torque) on the body, body frame, except gravity: the collective thrust
+    () along +z_B, the other forces (3,) (body and rotor drag; None without them) and the
+    torque (3,) (thrust moments, reaction torques, rotor drag moments, gyroscopic torque)."""
+    r = params.rotor_positions  # (R, 3)
+    rx, ry, rz = r[:, 0], r[:, 1], r[:, 2]  # (R,)
+    w2 = w * w
+    thrust = w2 * params.k_thrust  # T_i, (R,)
+    # sum_i r_i x (0, 0, T_i) = (sum y_i T_i, -sum x_i T_i, 0); reaction s_i k_torque w_i^2.
+    tx = _balanced_dot(ry, thrust)
+    ty = -_balanced_dot(rx, thrust)
+    tz = params.k_torque * _balanced_dot(params.rotor_directions, w2)
+    force = None
+    if aerodynamic_terms(params):
+        zero = jnp.zeros_like(tx)
+        fx, fy, fz = zero, zero, zero
+        if params.terms.drag:  # linear body drag, -diag(drag) v_B
+            fx = fx - params.drag[0] * v_body[0]
+            fy = fy - params.drag[1] * v_body[1]
+            fz = fz - params.drag[2] * v_body[2]
+        if params.terms.rotor_drag:
+            # Drag H_i of each rotor at its air velocity v_B + omega x r_i, applied at r_i.
+            p, q, rr = omega[0], omega[1], omega[2]
+            kd = params.rotor_drag
+            hx = -w * kd[0] * (v_body[0] + q * rz - rr * ry)
+            hy = -w * kd[1] * (v_body[1] + rr * rx - p * rz)
+            hz = -w * kd[2] * (v_body[2] + p * ry - q * rx)
+            fx = fx + _rotor_sum(hx)
+            fy = fy + _rotor_sum(hy)
+            fz = fz + _rotor_sum(hz)
+            tx = tx + _rotor_sum(ry * hz - rz * hy)
+            ty = ty + _rotor_sum(rz * hx - rx * hz)
+            tz = tz + _rotor_sum(rx * hy - ry * hx)
+        force = jnp.stack([fx, fy, fz])
+    if params.terms.gyroscopic:
+        # Rotor i spins about -s_i z_B (its reaction torque is +s_i about z_B), so the rotors'
+        # angular momentum is h = -J_r sum_i s_i w_i e_z and the body feels -omega x h.
+        spin = params.rotor_inertia * _balanced_dot(params.rotor_directions, w)
+        tx = tx + spin * omega[1]
+        ty = ty - spin * omega[0]
+    return _rotor_sum(thrust), force, jnp.stack([tx, ty, tz])
+
+
+def body_wrench(params: Params, w: Array, v_body: Array, omega: Array) -> tuple[Array, Array]:
     """Force and torque on the body, both (3,) in the body frame, except gravity.
 
     Args:
@@ -101,51 +127,15 @@ def body_wrench(
       w: (R,) rotor speeds, rad/s.
       v_body: (3,) velocity of the centre of mass relative to the air, body frame, m/s.
       omega: (3,) body rates, rad/s.
-      keep: applied to intermediate values that several components share (see
-        `jaxquad.dynamics.dynamics_with`); the identity by default.
 
     Returns:
       (force, torque): rotor thrust along +z_B, linear body drag, rotor drag (applied at each
       rotor), reaction torques s_i k_torque w_i^2 about +z_B, and the rotors' gyroscopic torque.
     """
-    r = params.rotor_positions  # (R, 3)
-    rx, ry, rz = r[:, 0], r[:, 1], r[:, 2]  # (R,)
-    w2 = w * w
-    thrust = each_component(jnp.multiply, w2, params.k_thrust)  # (R,)
-    unrolled = params.terms.motor_lag
-    total = _rotor_sum(thrust, unrolled)
-    zero = jnp.zeros_like(total)
-    # sum_i r_i x (0, 0, T_i) = (sum y_i T_i, -sum x_i T_i, 0)
-    fx, fy, fz = zero, zero, total
-    tx = _balanced_dot(ry, thrust, unrolled)
-    ty = -_balanced_dot(rx, thrust, unrolled)
-    tz = params.k_torque * _balanced_dot(params.rotor_directions, w2, unrolled)
-
-    if params.terms.drag:
-        fx = fx - params.drag[0] * v_body[0]
-        fy = fy - params.drag[1] * v_body[1]
-        fz = fz - params.drag[2] * v_body[2]
-    if params.terms.rotor_drag:
-        p, q, rr = omega[0], omega[1], omega[2]
-        # Air velocity at each rotor, v_B + omega x r_i, and the drag H_i there: (R,) each.
-        kd = params.rotor_drag
-        hx = -w * kd[0] * (v_body[0] + q * rz - rr * ry)
-        hy = -w * kd[1] * (v_body[1] + rr * rx - p * rz)
-        hz = -w * kd[2] * (v_body[2] + p * ry - q * rx)
-        hx, hy, hz = keep((hx, hy, hz))
-        fx = fx + _rotor_sum(hx, unrolled)
-        fy = fy + _rotor_sum(hy, unrolled)
-        fz = fz + _rotor_sum(hz, unrolled)
-        tx = tx + _rotor_sum(ry * hz - rz * hy, unrolled)
-        ty = ty + _rotor_sum(rz * hx - rx * hz, unrolled)
-        tz = tz + _rotor_sum(rx * hy - ry * hx, unrolled)
-    if params.terms.gyroscopic:
-        # Rotor i spins about -s_i z_B (its reaction torque is +s_i about z_B), so the rotors'
-        # angular momentum is h = -J_r sum_i s_i w_i e_z and the body feels -omega x h.
-        spin = params.rotor_inertia * _balanced_dot(params.rotor_directions, w, unrolled)
-        tx = tx + spin * omega[1]
-        ty = ty - spin * omega[0]
-    return jnp.stack([fx, fy, fz]), jnp.stack([tx, ty, tz])
+    thrust, force, torque = wrench_parts(params, w, v_body, omega)
+    zero = jnp.zeros_like(thrust)
+    along_z = jnp.stack([zero, zero, thrust])
+    return (along_z if force is None else along_z + force), torque
 
 
 def allocation_matrix(params: Params) -> Array:

@@ -13,15 +13,13 @@ gimbal lock).
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import threading
-from collections.abc import Callable, Iterator
 from typing import Any
 
 import jax
 import jax.numpy as jnp
-from jax.extend.core import get_opaque_trace_state
+
+from jaxquad._components import unstack
 
 __all__ = [
     "State",
@@ -69,7 +67,7 @@ class State:
 
 @dataclasses.dataclass(frozen=True)
 class EulerState:
-    """The Euler-angle state form of the seed assignment (ZYX angles instead of a quaternion).
+    """The state with ZYX Euler angles instead of a quaternion (Luukkonen 2011's form).
 
     Attributes:
       pos: (3,) world frame, m.  vel: (3,) world frame, m/s.
@@ -93,85 +91,15 @@ for _cls in (State, EulerState):
     )
 
 
-_split = threading.local()
-
-
-@contextlib.contextmanager
-def split_components() -> Iterator[None]:
-    """Within the block, `unstack` takes components apart with one `lax.split`, once per
-    array and trace.
-
-    The values are those of indexing. What differs is the derivative code: a split
-    transposes to one concatenate of the components' cotangents, where each indexed
-    component transposes to a zero-padded copy of the whole array, and the copies are summed
-    (on the CPU, most of the reverse pass of a rollout). The forward code of indexing is the
-    faster one, so rollouts trace their steps with indexing and their derivatives within
-    this block (`jaxquad.integrate`).
-    """
-    before = getattr(_split, "on", False)
-    _split.on = True
-    if not before:
-        _split.parts = {}
-    try:
-        yield
-    finally:
-        _split.on = before
-        if not before:
-            _split.parts = {}
-
-
-def splitting_components() -> bool:
-    """Whether `unstack` splits (inside `split_components`)."""
-    return getattr(_split, "on", False)
-
-
-def unstack(a: Array) -> tuple[Array, ...]:
-    """The components a[0], a[1], ... of `a` along its first axis (see `split_components`).
-
-    Within `split_components`, an array already taken apart in the same trace gives the
-    same components again: its cotangent is then one concatenate of the summed cotangents
-    of its components, where each split would transpose to a concatenate of its own, and
-    the whole-array sums of those ran in XLA:CPU's slowest kernels (benchmarks/RESULTS.md).
-    """
-    if not splitting_components():
-        a = jnp.asarray(a)
-        return tuple(a[i] for i in range(a.shape[0]))
-    trace = get_opaque_trace_state()
-    seen = _split.parts.get(id(a))
-    if seen is not None and seen[0] is a and seen[1] == trace:
-        return seen[2]
-    x = jnp.asarray(a)
-    if x.shape[0] == 1:
-        parts = (x[0],)
-    else:
-        parts = tuple(part[0] for part in jax.lax.split(x, (1,) * x.shape[0]))
-    # Holding `a` keeps its id from being reused while the entry lives (one block).
-    _split.parts[id(a)] = (a, trace, parts)
-    return parts
-
-
-def each_component(op: Callable[..., Array], v: Array, *shared: Array) -> Array:
-    """op(v, *shared) for v (k, ...) and values `shared` that broadcast against one component
-    v[i] (one value per vehicle, shared by the k components).
-
-    Inside `split_components`, component by component: a broadcast of `shared` across the k
-    components transposes to a reduction over them, which XLA:CPU computes inside its fused
-    kernels without vectorising them; applied to each component, the cotangents of `shared`
-    are k element-wise adds instead. The values are the same to rounding (XLA may divide by
-    a broadcast value as a product with its reciprocal).
-    """
-    v = jnp.asarray(v)
-    if not splitting_components() or v.shape[0] == 1 or all(jnp.ndim(x) >= v.ndim for x in shared):
-        return op(v, *shared)
-    # (concatenate, not stack: under vmap, stack puts the batch axis second, which a rollout's
-    # scan carry then failed to match when differentiated with a policy)
-    return jnp.concatenate([op(part, *shared)[None] for part in unstack(v)])
-
-
 def cross(a: Array, b: Array) -> Array:
     """a x b over the first (component) axis; trailing axes broadcast."""
     (a0, a1, a2), (b0, b1, b2) = unstack(a), unstack(b)
     return jnp.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+def column(m: Array, j: int) -> Array:
+    """m[:, j] of m (3, 3, ...), taken apart row by row (see `jaxquad._components`)."""
+    return jnp.stack([unstack(row)[j] for row in unstack(m)])
 
 
 def _dot3(a: Array, b: Array) -> Array:
@@ -219,7 +147,7 @@ def normalize_quat(q: Array) -> Array:
     x, y, z, w = unstack(q)
     n2 = x * x + y * y + z * z + w * w
     norm = jnp.where(n2 > 0, jnp.sqrt(jnp.where(n2 > 0, n2, 1.0)), 1.0)
-    return each_component(jnp.divide, q, norm)
+    return q / norm
 
 
 def quat_to_matrix(q: Array) -> Array:
@@ -361,7 +289,7 @@ def quat_derivative(q: Array, omega: Array) -> Array:
     """dq/dt = q (x) (omega, 0) / 2 for body rates omega and a body->world quaternion q."""
     x, y, z, qw = unstack(q)
     qv = jnp.stack([x, y, z])
-    vec = 0.5 * (each_component(jnp.multiply, omega, qw) + cross(qv, omega))
+    vec = 0.5 * (omega * qw + cross(qv, omega))
     return jnp.concatenate([vec, (-0.5 * _dot3(qv, omega))[None]])
 
 

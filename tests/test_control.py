@@ -20,8 +20,8 @@ from scipy.linalg import solve_continuous_are
 from scipy.spatial.transform import Rotation
 
 import jaxquad as jq
+from jaxquad._fast import _rollout
 from jaxquad.cli import main
-from jaxquad.integrate import _rollout
 
 RECOVERY_PRESETS = ["seed004", "hexacopter", "crazyflie"]
 CONTROLLERS = ["pd", "cascaded", "se3", "lqr"]

@@ -10,7 +10,8 @@ import pytest
 from scipy.integrate import solve_ivp
 
 import jaxquad as jq
-from jaxquad.integrate import _rollout, params_axes
+from jaxquad._fast import _rollout
+from jaxquad.integrate import params_axes
 
 # --------------------------------------------------------------------------- seed scenario
 
@@ -368,7 +369,7 @@ _FLAGS_CHILD = """
 import json, sys
 import jaxquad as jq  # arranges jaxquad.XLA_FLAGS unless JAXQUAD_XLA_FLAGS=0
 import jax, jax.numpy as jnp, numpy as np
-from jaxquad.integrate import _forward_chunk
+from jaxquad._fast import _forward_chunk
 from jaxquad.bench import bench_vehicle
 p = bench_vehicle(dtype=jnp.float32)  # seed004 with motor lag
 n, steps = 130, 300
@@ -467,7 +468,7 @@ def test_import_arranges_xla_flags_or_warns_once(mode, env, flags, warns):
 
 
 def test_use_xla_flags_keeps_a_threshold_and_refuses_once_jax_started(monkeypatch):
-    from jaxquad.integrate import _forward_chunk
+    from jaxquad._fast import _forward_chunk
 
     jnp.ones(1).block_until_ready()  # JAX has started in this process
     mine = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=2097152"
@@ -646,7 +647,7 @@ def test_derivative_strategy_is_an_option_and_auto_finds_closed_over_values():
     """derivative="recompute" and "direct" give the same gradient for a policy pytree; "auto"
     picks "direct" exactly when the policy closes over a traced value, and "recompute" refuses
     such a function (the custom rule cannot see the value)."""
-    from jaxquad.integrate import _derivative_rule
+    from jaxquad._fast import _derivative_rule
 
     p = jq.preset("seed004")
     s0 = jq.hover_state(p).replace(omega=jnp.array([0.3, -0.2, 0.1]))
@@ -693,7 +694,8 @@ def test_derivative_strategy_is_an_option_and_auto_finds_closed_over_values():
 
 
 def test_unstack_splits_and_indexes_to_the_same_values_and_gradients():
-    from jaxquad.state import quat_to_matrix, split_components, splitting_components
+    from jaxquad._components import split_components, splitting_components
+    from jaxquad.state import quat_to_matrix
 
     q = jnp.asarray(np.random.default_rng(0).normal(size=(4, 7)))
 

@@ -110,43 +110,11 @@ def test_euler_state_round_trip():
     np.testing.assert_allclose(jq.to_quat_state(e).quat, s.quat, atol=1e-12)
 
 
-@pytest.mark.parametrize("op", [jnp.multiply, jnp.divide, jnp.clip])
-def test_each_component_equals_the_broadcast_and_its_derivatives(op):
-    """Within split_components (the derivative trace of batch rollouts) each_component
-    applies op per component: the same values to rounding, and the same gradients with
-    respect to both the components and the shared per-vehicle values, as the broadcast."""
-    from jaxquad.state import each_component, split_components
-
-    rng = np.random.default_rng(2)
-    v = jnp.asarray(rng.normal(0.0, 2.0, (4, 7)))
-    shared = (jnp.asarray(rng.uniform(0.5, 1.5, 7)),)
-    if op is jnp.clip:
-        shared = (jnp.asarray(rng.uniform(-1.5, -0.5, 7)), jnp.asarray(rng.uniform(0.5, 1.5, 7)))
-
-    def loss(fn, v, shared):
-        return jnp.sum(jnp.sin(fn(v, *shared)) * jnp.arange(1.0, 5.0)[:, None])
-
-    def split(v, *shared):
-        with split_components():
-            return each_component(op, v, *shared)
-
-    want = op(v, *shared)
-    np.testing.assert_array_equal(each_component(op, v, *shared), want)
-    # (to rounding: XLA may divide by a broadcast value as a product with its reciprocal)
-    np.testing.assert_allclose(split(v, *shared), want, rtol=1e-15)
-    g_want = jax.grad(lambda v, s: loss(op, v, s), argnums=(0, 1))(v, shared)
-    g_got = jax.grad(lambda v, s: loss(split, v, s), argnums=(0, 1))(v, shared)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-12), g_got, g_want)
-    # Under vmap the components keep the batch axis where vmap put it.
-    batched = jax.vmap(lambda v, *s: split(v, *s), in_axes=(1,) + (0,) * len(shared))(v, *shared)
-    np.testing.assert_allclose(batched, want.T, rtol=1e-15)
-
-
 def test_unstack_splits_each_array_once_per_trace():
     """Within split_components an array taken apart twice in one trace gives the same
     components (one split); a branch, another trace, splits for itself (no leaked tracer);
     values and gradients are those of indexing."""
-    from jaxquad.state import split_components, splitting_components, unstack
+    from jaxquad._components import split_components, splitting_components, unstack
 
     a = jnp.asarray(np.random.default_rng(3).normal(0.0, 1.0, (3, 5)))
 

@@ -1,0 +1,88 @@
+"""Explicit Runge-Kutta steps: a Butcher tableau and the one stepper that serves them all."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import jax
+
+from jaxquad.params import Params
+from jaxquad.rotors import saturate
+from jaxquad.state import EulerState, State, normalize_quat
+
+__all__ = ["Tableau", "TABLEAUS", "tableau", "rk_step", "finish_step"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Tableau:
+    """Butcher tableau of an explicit Runge-Kutta method (lower-triangular `a`)."""
+
+    a: tuple[tuple[float, ...], ...]
+    b: tuple[float, ...]
+    c: tuple[float, ...]
+
+
+TABLEAUS: dict[str, Tableau] = {
+    "euler": Tableau(a=((),), b=(1.0,), c=(0.0,)),
+    "rk4": Tableau(
+        a=((), (0.5,), (0.0, 0.5), (0.0, 0.0, 1.0)),
+        b=(1 / 6, 1 / 3, 1 / 3, 1 / 6),
+        c=(0.0, 0.5, 0.5, 1.0),
+    ),
+}
+
+
+def tableau(method: str) -> Tableau:
+    try:
+        return TABLEAUS[method]
+    except KeyError:
+        raise ValueError(f"unknown method {method!r} (choose from {', '.join(TABLEAUS)})") from None
+
+
+def _same(x: Any) -> Any:
+    return x
+
+
+def _axpy(x: Any, dt: Any, terms: Any) -> Any:
+    """x + dt * sum(coef * k) over a pytree, term by term."""
+    for coef, k in terms:
+        if coef != 0.0:
+            x = jax.tree.map(lambda xi, ki, c=coef: xi + (c * dt) * ki, x, k)
+    return x
+
+
+def rk_step(
+    field: Callable[[Any, Any], tuple[Any, Any]],
+    x: Any,
+    t: Any,
+    dt: Any,
+    method: Tableau,
+    between: Callable[[Any], Any] = _same,
+) -> tuple[Any, Any]:
+    """One step of dx/dt = f(t, x), where ``field(t, x) = (f(t, x), aux)``.
+
+    Returns the new x and the aux of the last stage (the command that acted at the end of
+    the step). `between` is applied to each stage's state after the first and to each
+    stage's derivative (the fast layer's barriers; the identity leaves the values as they are).
+    """
+    ks: list[Any] = []
+    aux = None
+    for i, c_i in enumerate(method.c):
+        xi = _axpy(x, dt, zip(method.a[i], ks, strict=False))
+        if i > 0:
+            xi = between(xi)
+        k, aux = field(t + c_i * dt, xi)
+        ks.append(between(k))
+    return _axpy(x, dt, zip(method.b, ks, strict=True)), aux
+
+
+def finish_step(params: Params, state: State | EulerState, command: Any) -> State | EulerState:
+    """After a step: the quaternion renormalised; for instant rotors, the rotor speeds set to
+    the saturated command that acted at the end of the step."""
+    if isinstance(state, State):
+        state = state.replace(quat=normalize_quat(state.quat))
+    if not params.terms.motor_lag:
+        state = state.replace(rotor_speed=saturate(params, command).astype(state.rotor_speed.dtype))
+    return state

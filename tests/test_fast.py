@@ -1,0 +1,196 @@
+"""The fast layer of the rollouts against ``jax.vmap`` of the plain physics of one vehicle.
+
+`jaxquad._fast` runs the plain stages of `jaxquad.dynamics` in a component-first layout, with
+barriers, a packed state, blocks and its own derivative rule. Each of those must give the
+values (and the derivatives) of the plain code: every force term on and off, quaternion and
+Euler states, 4 and 6 rotors, commands and policies.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxquad as jq
+from jaxquad import _fast
+from jaxquad.params import Terms
+
+TERM_NAMES = ("drag", "rotor_drag", "motor_lag", "gyroscopic", "saturation")
+
+
+def _vehicle(terms: Terms, rotors: int = 4) -> jq.Params:
+    """A vehicle with every optional parameter non-zero and a full inertia tensor; `terms`
+    picks which of them act."""
+    angles = 2 * np.pi * np.arange(rotors) / rotors + 0.3
+    positions = np.stack([0.12 * np.cos(angles), 0.11 * np.sin(angles), 0.01 * np.ones(rotors)], 1)
+    inertia = np.array([[6e-3, 2e-4, -1e-4], [2e-4, 7e-3, 3e-4], [-1e-4, 3e-4, 1.1e-2]])
+    return jq.make_params(
+        terms=terms,
+        mass=0.9,
+        inertia=inertia.tolist(),
+        rotor_positions=positions.tolist(),
+        rotor_directions=[(-1) ** i for i in range(rotors)],
+        k_thrust=8e-6,
+        k_torque=1.5e-7,
+        drag=[0.12, 0.1, 0.2],
+        rotor_drag=[2e-4, 2.5e-4, 1e-4],
+        motor_tau=0.03,
+        rotor_inertia=3e-5,
+        rotor_speed_min=200.0,
+        rotor_speed_max=700.0,
+    )
+
+
+def _states(params: jq.Params, n: int, seed: int, euler: bool = False):
+    rng = np.random.default_rng(seed)
+    quat = rng.normal(size=(n, 4))
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    s = jq.State(
+        pos=jnp.asarray(rng.normal(0.0, 1.0, (n, 3))),
+        vel=jnp.asarray(rng.normal(0.0, 2.0, (n, 3))),
+        quat=jnp.asarray(quat),
+        omega=jnp.asarray(rng.normal(0.0, 2.0, (n, 3))),
+        rotor_speed=jnp.asarray(rng.uniform(300.0, 600.0, (n, params.num_rotors))),
+    )
+    return jax.vmap(jq.to_euler_state)(s) if euler else s
+
+
+def _plain_rollout(params, state0, commands, dt, method="rk4"):
+    """RK4 (or Euler) of `jq.dynamics` for one vehicle, written out: the reference."""
+    tab = jq.TABLEAUS[method]
+
+    def step(state, command):
+        ks = []
+        for i in range(len(tab.c)):
+            stage = state
+            for a, k in zip(tab.a[i], ks, strict=False):
+                stage = jax.tree.map(lambda x, d, a=a: x + a * dt * d, stage, k)
+            ks.append(jq.dynamics(params, stage, command))
+        new = state
+        for b, k in zip(tab.b, ks, strict=True):
+            new = jax.tree.map(lambda x, d, b=b: x + b * dt * d, new, k)
+        if isinstance(new, jq.State):
+            new = new.replace(quat=new.quat / jnp.linalg.norm(new.quat))
+        if not params.terms.motor_lag:
+            lo, hi = params.rotor_speed_min, params.rotor_speed_max
+            sat = jnp.clip(command, lo, hi) if params.terms.saturation else command
+            new = new.replace(rotor_speed=sat)
+        return new, new
+
+    final, _ = jax.lax.scan(step, state0, commands)
+    return final
+
+
+def _close(a, b, rtol):
+    jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=rtol, atol=rtol), a, b)
+
+
+@pytest.mark.parametrize(
+    "on", [tuple(i == j for j in range(5)) for i in range(5)] + [(False,) * 5, (True,) * 5]
+)
+def test_fast_dynamics_equals_vmap_of_dynamics_for_every_term(on):
+    """The fast composition of the stages (barriers, component-first layout) on a block of
+    vehicles equals `jq.dynamics` of each vehicle, for all 32 combinations of terms."""
+    params = _vehicle(Terms(**dict(zip(TERM_NAMES, on, strict=True))))
+    n = 5
+    for euler in (False, True):
+        states = _states(params, n, seed=sum(on), euler=euler)
+        commands = jnp.asarray(np.random.default_rng(1).uniform(150.0, 750.0, (n, 4)))
+        want = jax.vmap(jq.dynamics, in_axes=(None, 0, 0))(params, states, commands)
+        last = _fast._to_batch_last(params)
+        got = jax.jit(_fast._fast_dynamics)(
+            last,
+            jq.inverse_inertia(last),
+            jax.tree.map(lambda x: x.T, states),
+            commands.T,
+        )
+        _close(jax.tree.map(lambda x: x.T, got), want, 1e-12)
+
+
+@pytest.mark.parametrize(
+    "terms, rotors, euler, gradient",
+    [
+        (Terms(), 4, False, True),  # thrust alone, instant rotors: the plain step
+        (Terms(drag=True, gyroscopic=True), 4, True, False),  # the packed step, Euler state
+        (Terms(True, True, True, True, True), 6, False, True),  # every term, six rotors
+    ],
+)
+def test_batch_rollout_equals_vmap_of_the_plain_scan(terms, rotors, euler, gradient):
+    """batch_rollout (blocks, padding, packed or plain step) gives the final states of a plain
+    RK4 scan of `jq.dynamics`, vehicle by vehicle; its gradient with respect to the mass and
+    the initial state (jaxquad's derivative rule) matches central differences."""
+    params = _vehicle(terms, rotors)
+    n, steps, dt = 11, 40, 2e-3
+    s0 = _states(params, n, seed=rotors, euler=euler)
+    s0 = s0.replace(omega=0.2 * s0.omega, vel=0.2 * s0.vel)
+    commands = jnp.asarray(np.random.default_rng(3).uniform(350.0, 650.0, (n, steps, rotors)))
+    want = jax.vmap(_plain_rollout, in_axes=(None, 0, 0, None))(params, s0, commands, dt)
+    for chunk in (None, 4):
+        got = jq.batch_rollout(params, s0, commands, dt, save="final", chunk=chunk)
+        _close(got, want, 1e-11)
+    if not gradient:
+        return
+
+    @jax.jit
+    def loss(mass, state0):
+        final = jq.batch_rollout(params.replace(mass=mass), state0, commands, dt, save="final")
+        return jnp.sum(final.pos**2) + jnp.sum(final.omega**2)
+
+    g_mass, g_state = jax.jit(jax.grad(loss, argnums=(0, 1)))(params.mass, s0)
+    h = 1e-6
+    fd = (loss(params.mass + h, s0) - loss(params.mass - h, s0)) / (2 * h)
+    np.testing.assert_allclose(g_mass, fd, rtol=1e-6)
+    direction = jax.tree.map(
+        lambda x: jnp.asarray(np.random.default_rng(5).normal(size=x.shape)), s0
+    )
+    if isinstance(s0, jq.State):
+        direction = direction.replace(quat=jnp.zeros_like(s0.quat))  # normalised after each step
+    along = sum(
+        jnp.sum(g * d)
+        for g, d in zip(jax.tree.leaves(g_state), jax.tree.leaves(direction), strict=True)
+    )
+    step = jax.tree.map(lambda x, d: x + h * d, s0, direction)
+    back = jax.tree.map(lambda x, d: x - h * d, s0, direction)
+    np.testing.assert_allclose(
+        along, (loss(params.mass, step) - loss(params.mass, back)) / (2 * h), rtol=1e-6
+    )
+
+
+def test_closed_loop_batch_equals_vmap_of_the_plain_loop():
+    """A policy evaluated at every stage (PD with lag compensation) on the packed step: the
+    states of a plain loop over `jq.dynamics` with the policy called at each stage."""
+    params = jq.preset("crazyflie")
+    policy = jq.make_pd_hover(params)
+    n, steps, dt = 6, 50, 2e-3
+    s0 = _states(params, n, seed=7)
+    s0 = s0.replace(
+        quat=jnp.tile(jnp.array([0.05, -0.03, 0.0, 1.0]) / 1.0017, (n, 1)),
+        omega=0.3 * s0.omega,
+        rotor_speed=jnp.full((n, 4), float(jq.hover_speed(params))),
+    )
+
+    def plain(state0):
+        def step(state, k):
+            t = k * dt
+            memory = policy.update(policy.init(state0, 0.0), t, state, dt)
+
+            def field(tt, s):
+                return jq.dynamics(params, s, policy(memory, tt, s))
+
+            tab = jq.TABLEAUS["rk4"]
+            ks = []
+            for i in range(4):
+                stage = state
+                for a, kk in zip(tab.a[i], ks, strict=False):
+                    stage = jax.tree.map(lambda x, d, a=a: x + a * dt * d, stage, kk)
+                ks.append(field(t + tab.c[i] * dt, stage))
+            new = state
+            for b, kk in zip(tab.b, ks, strict=True):
+                new = jax.tree.map(lambda x, d, b=b: x + b * dt * d, new, kk)
+            return new.replace(quat=new.quat / jnp.linalg.norm(new.quat)), None
+
+        return jax.lax.scan(step, state0, jnp.arange(steps))[0]
+
+    want = jax.vmap(plain)(s0)
+    got = jq.batch_rollout(params, s0, policy, dt, steps=steps, save="final")
+    _close(got, want, 1e-10)
