@@ -33,7 +33,7 @@ import numpy as np
 from jax.custom_derivatives import SymbolicZero
 
 from jaxquad import _xla_flags
-from jaxquad._components import split_components, splitting_components
+from jaxquad._components import split_components, splitting_components, unstack
 from jaxquad._rk import Tableau, finish_step, rk_step, tableau
 from jaxquad.dynamics import (
     angular_acceleration,
@@ -72,10 +72,12 @@ def _fast_dynamics(
     w = effective_rotor_speed(params, state.rotor_speed, command)
     rot = _keep(rotation(state))
     v_body = _keep(body_velocity(rot, state.vel))
-    thrust, force, torque = _keep(wrench_parts(params, w, v_body, state.omega))
+    thrust, force, torque = wrench_parts(params, w, v_body, state.omega)
+    fx, fy, fz = unstack(force)
+    force, torque = _keep((jnp.stack([fx, fy, fz + thrust]), torque))  # thrust joins F_B
     return type(state)(
         state.vel,
-        linear_acceleration(params, rot, thrust, force),
+        linear_acceleration(params, rot, None, force),
         attitude_rate(state),
         angular_acceleration(params, inv_inertia, torque, state.omega),
         motor_derivative(params, state.rotor_speed, command),

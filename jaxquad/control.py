@@ -52,11 +52,9 @@ from jaxquad.rotors import allocation_matrix, hover_speed
 from jaxquad.state import (
     State,
     cross,
-    euler_rate_matrix,
     matrix_to_quat,
     quat_conjugate,
     quat_multiply,
-    quat_to_euler,
     quat_to_matrix,
 )
 from jaxquad.state import matvec as _matvec3
@@ -335,15 +333,28 @@ class PDHover(Policy, _Replace):
         c = _astype(self, dtype)
         ref = _flat(c.reference, t, dtype)
         p = c.params
-        euler = quat_to_euler(state.quat)
-        euler_dot = _matvec3(euler_rate_matrix(euler), state.omega)
-        tilt = jnp.maximum(jnp.cos(euler[0]) * jnp.cos(euler[1]), c.min_tilt_cos)
+        # The ZYX angles and their rates from R = R(q), with two arctangents and no other
+        # trigonometric function (XLA:CPU computes those element by element, unvectorised):
+        # cos(phi) cos(theta) = R33, and W(phi, theta) omega written with R's entries.
+        rot = quat_to_matrix(state.quat)
+        r11, r21, r31, r32, r33 = rot[0, 0], rot[1, 0], rot[2, 0], rot[2, 1], rot[2, 2]
+        cos_pitch = _safe_sqrt((1.0 - r31) * (1.0 + r31))
+        roll = jnp.arctan2(r32, r33)
+        pitch = jnp.arctan2(-r31, cos_pitch)
+        pq, qq, rq = state.omega[0], state.omega[1], state.omega[2]
+        yaw_rate_cp = (r32 * qq + r33 * rq) / cos_pitch  # cos(theta) d(psi)/dt
+        roll_rate = pq - r31 * yaw_rate_cp / cos_pitch
+        pitch_rate = (r33 * qq - r32 * rq) / cos_pitch
+        yaw_rate = yaw_rate_cp / cos_pitch
+        tilt = jnp.maximum(r33, c.min_tilt_cos)
         acc_z = c.kd_z * (ref.vel[2] - state.vel[2]) + c.kp_z * (ref.pos[2] - state.pos[2])
         thrust = p.mass * (p.gravity + acc_z) / tilt
-        yaw_err = ref.yaw - euler[2]
-        yaw_err = jnp.arctan2(jnp.sin(yaw_err), jnp.cos(yaw_err))
-        err = jnp.stack([-euler[0], -euler[1], yaw_err])
-        err_dot = jnp.stack([-euler_dot[0], -euler_dot[1], ref.yaw_rate - euler_dot[2]])
+        # psi_d - psi wrapped to [-pi, pi]: the angle from (cos psi, sin psi) ~ (R11, R21)
+        # to the reference heading.
+        sy, cy = jnp.sin(ref.yaw), jnp.cos(ref.yaw)
+        yaw_err = jnp.arctan2(sy * r11 - cy * r21, cy * r11 + sy * r21)
+        err = jnp.stack([-roll, -pitch, yaw_err])
+        err_dot = jnp.stack([-roll_rate, -pitch_rate, ref.yaw_rate - yaw_rate])
         torque = _matvec3(p.inertia, c.kp_att * err + c.kd_att * err_dot)
         return c.mixer(thrust, torque, state.rotor_speed)
 

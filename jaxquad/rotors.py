@@ -48,9 +48,17 @@ def motor_derivative(params: Params, rotor_speed: Array, command: Array) -> Arra
     return (saturate(params, command) - rotor_speed) / params.motor_tau
 
 
-def _rotor_sum(x: Array) -> Array:
-    """sum_i x_i over the rotor (first) axis, written out rotor by rotor (element-wise
-    arithmetic that XLA fuses with its neighbours)."""
+def _rotor_sum(x: Array, written_out: bool = True) -> Array:
+    """sum_i x_i over the rotor (first) axis.
+
+    written_out (static): rotor by rotor, element-wise arithmetic that XLA fuses with its
+    neighbours, which suits rotor speeds that change at every integrator stage (lagged
+    motors); otherwise a reduction, which XLA computes once and shares between the stages
+    where the rotor speeds are the same (instant rotors under a held command). The values
+    agree to rounding (benchmarks/RESULTS.md).
+    """
+    if not written_out:
+        return jnp.sum(x, axis=0)
     parts = unstack(x)
     total = parts[0]
     for part in parts[1:]:
@@ -58,14 +66,14 @@ def _rotor_sum(x: Array) -> Array:
     return total
 
 
-def _balanced_dot(arm: Array, value: Array) -> Array:
+def _balanced_dot(arm: Array, value: Array, written_out: bool = True) -> Array:
     """sum_i arm_i value_i, as (positive part) - (negative part).
 
     Mirror-symmetric terms then cancel exactly even when the compiler fuses multiply-adds,
     so a symmetric vehicle at hover feels exactly zero torque.
     """
-    positive = _rotor_sum(jnp.maximum(arm, 0.0) * value)
-    negative = _rotor_sum(jnp.maximum(-arm, 0.0) * value)
+    positive = _rotor_sum(jnp.maximum(arm, 0.0) * value, written_out)
+    negative = _rotor_sum(jnp.maximum(-arm, 0.0) * value, written_out)
     return positive - negative
 
 
@@ -84,10 +92,11 @@ def wrench_parts(
     rx, ry, rz = r[:, 0], r[:, 1], r[:, 2]  # (R,)
     w2 = w * w
     thrust = w2 * params.k_thrust  # T_i, (R,)
+    lagged = params.terms.motor_lag
     # sum_i r_i x (0, 0, T_i) = (sum y_i T_i, -sum x_i T_i, 0); reaction s_i k_torque w_i^2.
-    tx = _balanced_dot(ry, thrust)
-    ty = -_balanced_dot(rx, thrust)
-    tz = params.k_torque * _balanced_dot(params.rotor_directions, w2)
+    tx = _balanced_dot(ry, thrust, lagged)
+    ty = -_balanced_dot(rx, thrust, lagged)
+    tz = params.k_torque * _balanced_dot(params.rotor_directions, w2, lagged)
     force = None
     if aerodynamic_terms(params):
         zero = jnp.zeros_like(tx)
@@ -103,20 +112,20 @@ def wrench_parts(
             hx = -w * kd[0] * (v_body[0] + q * rz - rr * ry)
             hy = -w * kd[1] * (v_body[1] + rr * rx - p * rz)
             hz = -w * kd[2] * (v_body[2] + p * ry - q * rx)
-            fx = fx + _rotor_sum(hx)
-            fy = fy + _rotor_sum(hy)
-            fz = fz + _rotor_sum(hz)
-            tx = tx + _rotor_sum(ry * hz - rz * hy)
-            ty = ty + _rotor_sum(rz * hx - rx * hz)
-            tz = tz + _rotor_sum(rx * hy - ry * hx)
+            fx = fx + _rotor_sum(hx, lagged)
+            fy = fy + _rotor_sum(hy, lagged)
+            fz = fz + _rotor_sum(hz, lagged)
+            tx = tx + _rotor_sum(ry * hz - rz * hy, lagged)
+            ty = ty + _rotor_sum(rz * hx - rx * hz, lagged)
+            tz = tz + _rotor_sum(rx * hy - ry * hx, lagged)
         force = jnp.stack([fx, fy, fz])
     if params.terms.gyroscopic:
         # Rotor i spins about -s_i z_B (its reaction torque is +s_i about z_B), so the rotors'
         # angular momentum is h = -J_r sum_i s_i w_i e_z and the body feels -omega x h.
-        spin = params.rotor_inertia * _balanced_dot(params.rotor_directions, w)
+        spin = params.rotor_inertia * _balanced_dot(params.rotor_directions, w, lagged)
         tx = tx + spin * omega[1]
         ty = ty - spin * omega[0]
-    return _rotor_sum(thrust), force, jnp.stack([tx, ty, tz])
+    return _rotor_sum(thrust, lagged), force, jnp.stack([tx, ty, tz])
 
 
 def body_wrench(params: Params, w: Array, v_body: Array, omega: Array) -> tuple[Array, Array]:

@@ -8,6 +8,7 @@ flights from several initial states, of a batch of vehicles or with other gains 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import json
 import math
@@ -477,3 +478,61 @@ def test_se3_about_a_hover_equals_se3_about_the_same_rest_as_a_line():
     got = jax.jit(jax.vmap(hover, in_axes=(0, None, 0)))(memory, t, s0)
     want = jax.jit(jax.vmap(line, in_axes=(0, None, 0)))(memory, t, s0)
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-9)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class _Turning(jq.trajectory.Trajectory):
+    """At rest at `pos`, turning at 0.5 rad/s from the heading `heading` at t = 0."""
+
+    pos: jax.Array
+    heading: jax.Array
+    duration: jax.Array
+
+    def position(self, t):
+        return self.pos + jnp.zeros_like(t)
+
+    def yaw(self, t):
+        return self.heading + 0.5 * t
+
+
+def test_pd_hover_is_the_euler_angle_law_of_its_docstring():
+    """The PD computes its angles and rates from R without trigonometric calls; the law of
+    the docstring, written with scipy's ZYX angles and W(phi, theta), gives the same command
+    for attitudes across the range (yaw errors wrapping across +-pi included)."""
+    p = jq.preset("crazyflie")
+    ref = _Turning(jnp.array([0.1, 0.0, 0.4]), jnp.asarray(3.0), jnp.asarray(10.0))
+    policy = jq.make_pd_hover(p, ref)
+    rng = np.random.default_rng(4)
+    angles = np.column_stack(
+        [rng.uniform(-1.2, 1.2, 8), rng.uniform(-1.2, 1.2, 8), rng.uniform(-3.1, 3.1, 8)]
+    )
+    rotor = rng.uniform(1500.0, 2000.0, (8, 4))
+    for (roll, pitch, yaw), w in zip(angles, rotor, strict=True):
+        quat = Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_quat()
+        omega = rng.normal(0.0, 2.0, 3)
+        state = jq.State(
+            pos=jnp.asarray(rng.normal(0.0, 0.3, 3)),
+            vel=jnp.asarray(rng.normal(0.0, 0.5, 3)),
+            quat=jnp.asarray(quat),
+            omega=jnp.asarray(omega),
+            rotor_speed=jnp.asarray(w),
+        )
+        got = policy(None, jnp.asarray(0.0), state)
+        sr, cr, tp, cp = np.sin(roll), np.cos(roll), np.tan(pitch), np.cos(pitch)
+        w_rate = np.array([[1, sr * tp, cr * tp], [0, cr, -sr], [0, sr / cp, cr / cp]])
+        eta_dot = w_rate @ omega
+        c = policy
+        acc_z = float(c.kd_z) * (0.0 - float(state.vel[2])) + float(c.kp_z) * (
+            0.4 - float(state.pos[2])
+        )
+        tilt = max(cr * cp, float(c.min_tilt_cos))
+        thrust = float(p.mass) * (float(p.gravity) + acc_z) / tilt
+        yaw_err = (3.0 - yaw + np.pi) % (2 * np.pi) - np.pi
+        err = np.array([-roll, -pitch, yaw_err])
+        err_dot = np.array([-eta_dot[0], -eta_dot[1], 0.5 - eta_dot[2]])
+        torque = np.asarray(p.inertia) @ (
+            np.asarray(c.kp_att) * err + np.asarray(c.kd_att) * err_dot
+        )
+        want = c.mixer(jnp.asarray(thrust), jnp.asarray(torque), state.rotor_speed)
+        np.testing.assert_allclose(got, want, rtol=1e-9)
