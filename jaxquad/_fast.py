@@ -497,6 +497,21 @@ class _BatchLastPolicy(Policy):
         return jax.vmap(lambda s: self.policy.init(s, t0), in_axes=-1, out_axes=-1)(state0)
 
     def update(self, memory, t, state, dt):
+        sample = getattr(self.policy, "sample", None)
+        if sample is not None and hasattr(self.policy, "due"):
+            # A clock shared by the vehicles (`SampleAndHold`): all of them sample at the
+            # same steps, so one branch samples them all and the other steps skip the inner
+            # policy, where a per-vehicle select would compute and discard it at every step.
+            def sampled(memory):
+                one = functools.partial(sample, t=t, dt=dt)
+                return jax.vmap(lambda m, s: one(m, state=s), in_axes=(-1, -1), out_axes=-1)(
+                    memory, state
+                )
+
+            first = jax.tree.map(lambda x: x[..., 0], memory)
+            due = self.policy.due(first, t, dt)
+            return jax.lax.cond(due, sampled, lambda memory: memory, memory)
+
         def one(m, s):
             return self.policy.update(m, t, s, dt)
 

@@ -560,14 +560,23 @@ class SampleAndHold(Policy, _Replace):
         command = jax.eval_shape(self.policy, inner, t0, state0)
         return HoldMemory(inner, jnp.zeros(command.shape, dtype), t0)
 
-    def update(self, memory: HoldMemory, t: Array, state: State, dt: Array) -> HoldMemory:
-        dtype = memory.next_time.dtype
-        period = jnp.asarray(self.period, dtype)
-        due = t + 0.5 * dt >= memory.next_time
+    def due(self, memory: HoldMemory, t: Array, dt: Array) -> Array:
+        """Whether the step starting at t samples: its midpoint reaches the next sample time.
+        The clock depends on t, dt and the period only, so in a batch every vehicle samples
+        at the same steps (`batch_rollout` then samples all of them under one branch)."""
+        return t + 0.5 * dt >= memory.next_time
+
+    def sample(self, memory: HoldMemory, t: Array, state: State, dt: Array) -> HoldMemory:
+        """The memory after a sample at t: the inner policy advanced and its command held."""
+        period = jnp.asarray(self.period, memory.next_time.dtype)
         inner = self.policy.update(memory.inner, t, state, jnp.maximum(period, dt))
         command = jnp.asarray(self.policy(inner, t, state), memory.command.dtype)
         next_time = jnp.maximum(memory.next_time + period, t + dt)
-        sampled = HoldMemory(inner, command, next_time)
+        return HoldMemory(inner, command, next_time)
+
+    def update(self, memory: HoldMemory, t: Array, state: State, dt: Array) -> HoldMemory:
+        due = self.due(memory, t, dt)
+        sampled = self.sample(memory, t, state, dt)
         return jax.tree.map(lambda new, old: jnp.where(due, new, old), sampled, memory)
 
     def __call__(self, memory: HoldMemory, t: Array, state: State) -> Array:

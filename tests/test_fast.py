@@ -194,3 +194,44 @@ def test_closed_loop_batch_equals_vmap_of_the_plain_loop():
     want = jax.vmap(plain)(s0)
     got = jq.batch_rollout(params, s0, policy, dt, steps=steps, save="final")
     _close(got, want, 1e-10)
+
+
+def test_held_policies_sample_all_vehicles_under_one_branch_as_each_alone():
+    """batch_rollout samples a `SampleAndHold` for all vehicles under one `lax.cond` (its
+    clock is shared); a single rollout selects per vehicle. The same states, for a period of
+    three steps and for one that is not a whole number of steps, and a gradient that matches
+    central differences."""
+    params = jq.preset("crazyflie")
+    held = jq.sample_and_hold(jq.make_se3(params), 1000.0 / 3.0)
+    n, steps, dt = 5, 40, 1e-3
+    s0 = _states(params, n, seed=9)
+    s0 = s0.replace(
+        quat=jnp.tile(jnp.array([0.1, -0.05, 0.02, 1.0]) / 1.0070, (n, 1)),
+        omega=0.5 * s0.omega,
+        vel=0.2 * s0.vel,
+        rotor_speed=jnp.full((n, 4), float(jq.hover_speed(params))),
+    )
+
+    @jax.jit
+    def batch(mass, period):
+        policy = held.replace(period=period)
+        final = jq.batch_rollout(
+            params.replace(mass=mass), s0, policy, dt, steps=steps, save="final"
+        )
+        return final, jnp.sum(final.pos**2) + jnp.sum(final.omega**2)
+
+    @jax.jit
+    def alone(period):
+        policy = held.replace(period=period)
+        fly = lambda s: jq.rollout(params, s, policy, dt, steps=steps, save="final")  # noqa: E731
+        return jax.vmap(fly)(s0)
+
+    for period in (3e-3, 1.0 / 700.0):
+        _close(batch(params.mass, period)[0], alone(period), 1e-10)
+
+    def loss(mass):
+        return batch(mass, 3e-3)[1]
+
+    h = 1e-6
+    fd = (loss(params.mass + h) - loss(params.mass - h)) / (2 * h)
+    np.testing.assert_allclose(jax.grad(loss)(params.mass), fd, rtol=1e-6)
