@@ -575,9 +575,14 @@ class SampleAndHold(Policy, _Replace):
         return HoldMemory(inner, command, next_time)
 
     def update(self, memory: HoldMemory, t: Array, state: State, dt: Array) -> HoldMemory:
-        due = self.due(memory, t, dt)
-        sampled = self.sample(memory, t, state, dt)
-        return jax.tree.map(lambda new, old: jnp.where(due, new, old), sampled, memory)
+        # A branch: in a batch the clock is shared, so the inner policy runs only at the
+        # steps that sample (under a vmap over clocks it becomes a select).
+        return jax.lax.cond(
+            self.due(memory, t, dt),
+            lambda m: self.sample(m, t, state, dt),
+            lambda m: m,
+            memory,
+        )
 
     def __call__(self, memory: HoldMemory, t: Array, state: State) -> Array:
         return memory.command

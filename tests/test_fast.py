@@ -228,6 +228,11 @@ def test_held_policies_sample_all_vehicles_under_one_branch_as_each_alone():
 
     for period in (3e-3, 1.0 / 700.0):
         _close(batch(params.mass, period)[0], alone(period), 1e-10)
+    # The clock (the memory's next sample time) is found to be the same for every vehicle,
+    # so it stays unbatched and the branch is one for the batch; the rest is per vehicle.
+    last = jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), s0)
+    wrapped = _fast._BatchLastPolicy.of(held, last, jnp.asarray(0.0), jnp.asarray(dt))
+    assert wrapped.shared == (False, False, True)
 
     def loss(mass):
         return batch(mass, 3e-3)[1]
