@@ -37,27 +37,21 @@ from jaxquad import _xla_flags
 from jaxquad._components import split_components, splitting_components, unstack
 from jaxquad._rk import Tableau, finish_step, rk_step, tableau
 from jaxquad.dynamics import (
-    angular_acceleration,
-    attitude_rate,
     body_velocity,
     dynamics_with,
     inverse_inertia,
-    linear_acceleration,
     rotation,
+    state_derivative,
 )
 from jaxquad.params import Params, leaf_ndims
 from jaxquad.policy import Policy
-from jaxquad.rotors import aerodynamic_terms, effective_rotor_speed, motor_derivative, wrench_parts
+from jaxquad.rotors import aerodynamic_terms, effective_rotor_speed, wrench_parts
 from jaxquad.state import EulerState, State
 
 Array = jax.Array
 CommandFn = Callable[[Array, Any], Array]
 
 _keep = jax.lax.optimization_barrier
-
-
-def _same(x: Any) -> Any:
-    return x
 
 
 def _fast_dynamics(
@@ -76,13 +70,7 @@ def _fast_dynamics(
     thrust, force, torque = wrench_parts(params, w, v_body, state.omega)
     fx, fy, fz = unstack(force)
     force, torque = _keep((jnp.stack([fx, fy, fz + thrust]), torque))  # thrust joins F_B
-    return type(state)(
-        state.vel,
-        linear_acceleration(params, rot, None, force),
-        attitude_rate(state),
-        angular_acceleration(params, inv_inertia, torque, state.omega),
-        motor_derivative(params, state.rotor_speed, command),
-    )
+    return state_derivative(params, inv_inertia, state, command, rot, (None, force, torque))
 
 
 def _stage_derivative(
@@ -271,8 +259,8 @@ def _per_rotor(params: Params) -> Params:
     """Params whose `ROTOR_SCALARS` leaves, (N,) in a block, are repeated to (R, N) as one
     row per rotor: the force model applies them to per-rotor arrays, and a (N,) leaf
     broadcast across the rotors transposes to a reduction over them, which XLA:CPU computes
-    without vectorising its fused kernel (a broadcast); the (R, N) leaf's
-    cotangent is summed over its rows by element-wise adds instead (benchmarks/RESULTS.md)."""
+    inside its fused kernels without vectorising them; the (R, N) leaf's cotangent is summed
+    over its rows by element-wise adds instead (benchmarks/RESULTS.md)."""
     rotors = params.rotor_directions.shape[0]
     rows = {k: jnp.concatenate([getattr(params, k)[None]] * rotors) for k in ROTOR_SCALARS}
     return params.replace(**rows, terms=params.terms)
@@ -541,8 +529,8 @@ class _BatchLastPolicy(Policy):
         one = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[:-1], x.dtype), state0)
         n_state = len(jax.tree.leaves(one))
         batched = _depends(lambda s: policy.init(s, t0), (one,), [True] * n_state)
+        memory = jax.eval_shape(policy.init, one, t0)
         while True:
-            memory = jax.eval_shape(policy.init, one, t0)
             on = batched + [True] * n_state + [False, False]
             after = _depends(
                 lambda m, s, t, h: policy.update(m, t, s, h), (memory, one, t0, dt), on

@@ -93,8 +93,8 @@ TERM_VALUES: dict[str, dict[str, Any]] = {
 }
 COMMAND_SPREAD = 20.0  # rad/s: commands are uniform in hover +- this, drawn per step.
 
-# Slow baselines run at small N only, and RotorPy (about 30 k vehicle-steps/s) over fewer
-# steps: its cost is per step, so its throughput does not depend on the horizon.
+# Slow baselines run at small N only, and RotorPy over fewer steps: its cost is per step, so
+# its throughput does not depend on the horizon (its speed: benchmarks/RESULTS.md).
 BASELINE_MAX_N = {"scipy": 10, "rotorpy": 1000}
 ROTORPY_MAX_STEPS = 100
 BASELINE_MAX_REPEATS = 3  # numpy, scipy, crazyflow, rotorpy

@@ -333,9 +333,10 @@ class PDHover(Policy, _Replace):
         c = _astype(self, dtype)
         ref = _flat(c.reference, t, dtype)
         p = c.params
-        # The ZYX angles and their rates from R = R(q), with two arctangents and no other
-        # trigonometric function (XLA:CPU computes those element by element, unvectorised):
-        # cos(phi) cos(theta) = R33, and W(phi, theta) omega written with R's entries.
+        # The ZYX angles and their rates from R = R(q): three arctangents (roll, pitch and the
+        # wrapped yaw error) and no sine, cosine or tangent of the state, which XLA:CPU
+        # computes element by element, unvectorised; cos(phi) cos(theta) = R33, and
+        # W(phi, theta) omega written with R's entries.
         rot = quat_to_matrix(state.quat)
         r11, r21, r31, r32, r33 = rot[0, 0], rot[1, 0], rot[2, 0], rot[2, 1], rot[2, 2]
         cos_pitch = _safe_sqrt((1.0 - r31) * (1.0 + r31))

@@ -41,6 +41,7 @@ __all__ = [
     "linear_acceleration",
     "angular_acceleration",
     "attitude_rate",
+    "state_derivative",
 ]
 
 Array = jax.Array
@@ -97,14 +98,17 @@ def attitude_rate(state: State | EulerState) -> Array:
     return quat_derivative(state.quat, state.omega)
 
 
-def dynamics_with(
-    params: Params, inv_inertia: Array, state: State | EulerState, command: Array
+def state_derivative(
+    params: Params,
+    inv_inertia: Array,
+    state: State | EulerState,
+    command: Array,
+    rot: Array,
+    wrench: tuple[Array | None, Array | None, Array],
 ) -> State | EulerState:
-    """`dynamics` with the inverse inertia supplied (computed once outside a rollout)."""
-    w = effective_rotor_speed(params, state.rotor_speed, command)
-    rot = rotation(state)
-    v_body = body_velocity(rot, state.vel)
-    thrust, force, torque = wrench_parts(params, w, v_body, state.omega)
+    """The derivative of the state from its rotation and the (thrust, force, torque) on the
+    body (`jaxquad.rotors.wrench_parts`; see `linear_acceleration` for thrust None)."""
+    thrust, force, torque = wrench
     return type(state)(
         state.vel,
         linear_acceleration(params, rot, thrust, force),
@@ -112,6 +116,16 @@ def dynamics_with(
         angular_acceleration(params, inv_inertia, torque, state.omega),
         motor_derivative(params, state.rotor_speed, command),
     )
+
+
+def dynamics_with(
+    params: Params, inv_inertia: Array, state: State | EulerState, command: Array
+) -> State | EulerState:
+    """`dynamics` with the inverse inertia supplied (computed once outside a rollout)."""
+    w = effective_rotor_speed(params, state.rotor_speed, command)
+    rot = rotation(state)
+    wrench = wrench_parts(params, w, body_velocity(rot, state.vel), state.omega)
+    return state_derivative(params, inv_inertia, state, command, rot, wrench)
 
 
 def dynamics(params: Params, state: State | EulerState, command: Array) -> State | EulerState:
