@@ -18,7 +18,7 @@ _xla_flags.arrange()  # before anything can start JAX's backends
 
 # ruff: noqa: E402
 
-from jaxquad.dynamics import dynamics, hover_state, inverse_inertia
+from jaxquad.control.scenarios import PiecewisePolicy, scenario, seed004_scenario
 from jaxquad.errors import UserError
 from jaxquad.integrate import (
     COMPILER_OPTIONS,
@@ -31,7 +31,8 @@ from jaxquad.integrate import (
     step,
     use_xla_flags,
 )
-from jaxquad.params import (
+from jaxquad.multirotor.dynamics import dynamics, hover_state, inverse_inertia
+from jaxquad.multirotor.params import (
     Params,
     Terms,
     load_params,
@@ -43,10 +44,9 @@ from jaxquad.params import (
     preset_source,
     write_params_toml,
 )
-from jaxquad.policy import FunctionPolicy, Policy, as_policy
-from jaxquad.rotors import allocation_matrix, body_wrench, hover_speed
-from jaxquad.scenarios import PiecewisePolicy, scenario, seed004_scenario
-from jaxquad.state import (
+from jaxquad.multirotor.policy import FunctionPolicy, Policy, as_policy
+from jaxquad.multirotor.rotors import allocation_matrix, body_wrench, hover_speed
+from jaxquad.multirotor.state import (
     EulerState,
     State,
     euler_rate_matrix,
@@ -117,8 +117,8 @@ __all__ = [
 ]
 
 # The single-track car, momentum-theory sizing, and motors and batteries.
-from jaxquad import ground, motor, sizing  # noqa: E402
-from jaxquad.ground import (  # noqa: E402
+from jaxquad.extras import ground, motor, sizing  # noqa: E402
+from jaxquad.extras.ground import (  # noqa: E402
     CarCommand,
     CarForces,
     CarParams,
@@ -130,7 +130,7 @@ from jaxquad.ground import (  # noqa: E402
     make_car,
     simulate_car,
 )
-from jaxquad.motor import (  # noqa: E402
+from jaxquad.extras.motor import (  # noqa: E402
     Battery,
     BrushlessMotor,
     electrical_energy,
@@ -140,7 +140,7 @@ from jaxquad.motor import (  # noqa: E402
     make_motor,
     rotor_electrical_power,
 )
-from jaxquad.sizing import Sizing, size_multirotor  # noqa: E402
+from jaxquad.extras.sizing import Sizing, size_multirotor  # noqa: E402
 
 __all__ += [
     "Battery",
@@ -169,8 +169,9 @@ __all__ += [
 ]
 
 # Reference trajectories and inverse dynamics (differential flatness).
-from jaxquad import flatness, trajectory  # noqa: E402
-from jaxquad.flatness import (  # noqa: E402
+from jaxquad import trajectory  # noqa: E402
+from jaxquad.trajectory import flatness  # noqa: E402
+from jaxquad.trajectory.flatness import (  # noqa: E402
     FeedforwardPolicy,
     FeedforwardTable,
     InverseDynamics,
@@ -181,7 +182,7 @@ from jaxquad.flatness import (  # noqa: E402
     reference_states,
     rotor_command,
 )
-from jaxquad.trajectory import (  # noqa: E402
+from jaxquad.trajectory.polynomial import (  # noqa: E402
     Circle,
     FlatOutput,
     Hover,
@@ -268,10 +269,10 @@ __all__ += [
 ]
 
 # System identification: flight logs, a generator of flights with known truth, and the fit.
-from jaxquad import flights, logs, sysid  # noqa: E402
-from jaxquad.flights import NoiseModel, SetpointFlyer, add_noise, generate_flight  # noqa: E402
-from jaxquad.logs import FlightLog, read_log, write_log  # noqa: E402
-from jaxquad.sysid import FitResult, equation_error, identify, write_fit_json  # noqa: E402
+from jaxquad import sysid  # noqa: E402
+from jaxquad.sysid import FitResult, equation_error, flights, identify, logs, write_fit_json  # noqa: E402  # noqa: E402
+from jaxquad.sysid.flights import NoiseModel, SetpointFlyer, add_noise, generate_flight  # noqa: E402
+from jaxquad.sysid.logs import FlightLog, read_log, write_log  # noqa: E402
 
 __all__ += [
     "FitResult",

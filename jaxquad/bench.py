@@ -53,17 +53,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxquad._fast import _forward_chunk
-from jaxquad.dynamics import hover_state
+from jaxquad.fast import forward_chunk
 from jaxquad.integrate import (
     COMPILER_OPTIONS,
     TABLEAUS,
     Tableau,
     batch_rollout,
 )
-from jaxquad.params import PRESETS, Params, Terms, params_from_dict
-from jaxquad.rotors import hover_speed
-from jaxquad.state import State
+from jaxquad.multirotor.dynamics import hover_state
+from jaxquad.multirotor.params import PRESETS, Params, Terms, params_from_dict
+from jaxquad.multirotor.rotors import hover_speed
+from jaxquad.multirotor.state import State
 
 __all__ = [
     "BASELINES",
@@ -874,7 +874,7 @@ def run_bench(opts: BenchOptions, log: Callable[[str], None] = _log) -> dict:
         "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "compiler_options": dict(COMPILER_OPTIONS),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
-        "chunk": _forward_chunk(opts.chunk),
+        "chunk": forward_chunk(opts.chunk),
         "vehicle": {
             "preset": "seed004",
             "terms": list(opts.terms),

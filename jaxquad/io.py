@@ -20,7 +20,7 @@ import jax
 import numpy as np
 
 from jaxquad.errors import UserError
-from jaxquad.state import State, quat_to_euler
+from jaxquad.multirotor.state import State, quat_to_euler
 
 __all__ = [
     "trajectory_columns",

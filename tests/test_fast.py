@@ -1,6 +1,6 @@
 """The fast layer of the rollouts against ``jax.vmap`` of the plain physics of one vehicle.
 
-`jaxquad._fast` runs the plain stages of `jaxquad.dynamics` in a component-first layout, with
+`jaxquad.fast` runs the plain stages of `jaxquad.dynamics` in a component-first layout, with
 barriers, a packed state, blocks and its own derivative rule. Each of those must give the
 values (and the derivatives) of the plain code: every force term on and off, quaternion and
 Euler states, 4 and 6 rotors, commands and policies.
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 import jaxquad as jq
-from jaxquad import _fast
-from jaxquad.params import Terms
+from jaxquad import fast as _fast
+from jaxquad.multirotor.params import Terms
 
 TERM_NAMES = ("drag", "rotor_drag", "motor_lag", "gyroscopic", "saturation")
 
@@ -97,8 +97,8 @@ def test_fast_dynamics_equals_vmap_of_dynamics_for_every_term(on):
         states = _states(params, n, seed=sum(on), euler=euler)
         commands = jnp.asarray(np.random.default_rng(1).uniform(150.0, 750.0, (n, 4)))
         want = jax.vmap(jq.dynamics, in_axes=(None, 0, 0))(params, states, commands)
-        last = _fast._to_batch_last(params)
-        got = jax.jit(_fast._fast_dynamics)(
+        last = _fast.to_batch_last(params)
+        got = jax.jit(_fast.fast_dynamics)(
             last,
             jq.inverse_inertia(last),
             jax.tree.map(lambda x: x.T, states),
@@ -231,7 +231,7 @@ def test_held_policies_sample_all_vehicles_under_one_branch_as_each_alone():
     # The clock (the memory's next sample time) is found to be the same for every vehicle,
     # so it stays unbatched and the branch is one for the batch; the rest is per vehicle.
     last = jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), s0)
-    wrapped = _fast._BatchLastPolicy.of(held, last, jnp.asarray(0.0), jnp.asarray(dt))
+    wrapped = _fast.BatchLastPolicy.of(held, last, jnp.asarray(0.0), jnp.asarray(dt))
     assert wrapped.shared == (False, False, True)
 
     def loss(mass):

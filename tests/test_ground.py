@@ -16,7 +16,7 @@ import pytest
 import jaxquad
 from jaxquad.cli import main
 from jaxquad.errors import UserError
-from jaxquad.ground import (
+from jaxquad.extras.ground import (
     LECTURE_CAR,
     LECTURE_CASES,
     LECTURE_TURN_RADIUS,

@@ -10,7 +10,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 import jaxquad as jq
-from jaxquad._fast import _rollout
+from jaxquad.fast import derivative_rule, forward_chunk, scan_rollout_jit
 from jaxquad.integrate import params_axes
 
 # --------------------------------------------------------------------------- seed scenario
@@ -307,12 +307,12 @@ def test_no_recompilation_for_new_values():
     s0 = jq.hover_state(p)
     commands = jnp.full((100, 4), 610.0)
     jq.rollout(p, s0, commands, 1e-3)
-    before = _rollout._cache_size()
+    before = scan_rollout_jit._cache_size()
     for mass in (0.4, 0.5, 0.6):
         jq.rollout(
             p.replace(mass=jnp.asarray(mass)), s0.replace(pos=jnp.ones(3)), commands + mass, 2e-3
         )
-    assert _rollout._cache_size() == before
+    assert scan_rollout_jit._cache_size() == before
 
 
 def test_compiler_options_change_compile_time_only():
@@ -369,7 +369,7 @@ _FLAGS_CHILD = """
 import json, sys
 import jaxquad as jq  # arranges jaxquad.XLA_FLAGS unless JAXQUAD_XLA_FLAGS=0
 import jax, jax.numpy as jnp, numpy as np
-from jaxquad._fast import _forward_chunk
+from jaxquad.fast import forward_chunk
 from jaxquad.bench import bench_vehicle
 p = bench_vehicle(dtype=jnp.float32)  # seed004 with motor lag
 n, steps = 130, 300
@@ -384,7 +384,7 @@ out = compiled(cmd)
 np.savez(sys.argv[2], *[np.asarray(x) for x in jax.tree.leaves(out)])
 text = compiled.as_text()
 print(json.dumps({"small_calls": text.count('xla_cpu_small_call="true"'),
-                  "chunk": _forward_chunk("auto")}))
+                  "chunk": forward_chunk("auto")}))
 """
 
 
@@ -468,21 +468,20 @@ def test_import_arranges_xla_flags_or_warns_once(mode, env, flags, warns):
 
 
 def test_use_xla_flags_keeps_a_threshold_and_refuses_once_jax_started(monkeypatch):
-    from jaxquad._fast import _forward_chunk
 
     jnp.ones(1).block_until_ready()  # JAX has started in this process
     mine = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=2097152"
     monkeypatch.setenv("XLA_FLAGS", f"--xla_force_host_platform_device_count=1 {mine}")
     assert jq.use_xla_flags() == f"--xla_force_host_platform_device_count=1 {mine}"
-    assert _forward_chunk("auto") == 64
+    assert forward_chunk("auto") == 64
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
     with pytest.raises(RuntimeError, match="already started"):
         jq.use_xla_flags()
-    assert _forward_chunk("auto") == 256
-    assert (_forward_chunk(None), _forward_chunk(100)) == (None, 100)
+    assert forward_chunk("auto") == 256
+    assert (forward_chunk(None), forward_chunk(100)) == (None, 100)
     for bad in (0, -3, 2.5, True, "all"):
         with pytest.raises(ValueError, match="chunk"):
-            _forward_chunk(bad)
+            forward_chunk(bad)
 
 
 # --------------------------------------------------------------------------- gradients
@@ -647,13 +646,12 @@ def test_derivative_strategy_is_an_option_and_auto_finds_closed_over_values():
     """derivative="recompute" and "direct" give the same gradient for a policy pytree; "auto"
     picks "direct" exactly when the policy closes over a traced value, and "recompute" refuses
     such a function (the custom rule cannot see the value)."""
-    from jaxquad._fast import _derivative_rule
 
     p = jq.preset("seed004")
     s0 = jq.hover_state(p).replace(omega=jnp.array([0.3, -0.2, 0.1]))
     policy = jq.make_pd_hover(p)
-    assert _derivative_rule("auto", policy, s0, 0.0, 1e-3, batched=False) == "recompute"
-    assert _derivative_rule("auto", None, s0, 0.0, 1e-3, batched=False) == "recompute"
+    assert derivative_rule("auto", policy, s0, 0.0, 1e-3, batched=False) == "recompute"
+    assert derivative_rule("auto", None, s0, 0.0, 1e-3, batched=False) == "recompute"
     seen = []
 
     def gain_loss(scale, rule):
@@ -670,7 +668,7 @@ def test_derivative_strategy_is_an_option_and_auto_finds_closed_over_values():
         def fn(t, s):
             return s0.rotor_speed + theta * jnp.array([1.0, -1.0, 1.0, -1.0])
 
-        seen.append(_derivative_rule("auto", jq.as_policy(fn), s0, 0.0, 1e-3, batched=False))
+        seen.append(derivative_rule("auto", jq.as_policy(fn), s0, 0.0, 1e-3, batched=False))
         out = jq.rollout(p, s0, fn, 1e-3, steps=40, method="euler", derivative=rule)
         return jnp.sum(out.omega**2)
 
@@ -694,8 +692,8 @@ def test_derivative_strategy_is_an_option_and_auto_finds_closed_over_values():
 
 
 def test_unstack_splits_and_indexes_to_the_same_values_and_gradients():
-    from jaxquad._components import split_components, splitting_components
-    from jaxquad.state import quat_to_matrix
+    from jaxquad.fast.components import split_components, splitting_components
+    from jaxquad.multirotor.state import quat_to_matrix
 
     q = jnp.asarray(np.random.default_rng(0).normal(size=(4, 7)))
 

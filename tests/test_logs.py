@@ -12,7 +12,7 @@ import pytest
 
 from jaxquad.cli import main
 from jaxquad.errors import UserError
-from jaxquad.logs import FlightLog, log_columns, read_log, write_log
+from jaxquad.sysid.logs import FlightLog, log_columns, read_log, write_log
 
 N = 40
 
@@ -42,7 +42,7 @@ def _write_csv(path, header: list[str], rows: np.ndarray | list) -> None:
 
 
 def _table(log: FlightLog) -> tuple[list[str], np.ndarray]:
-    from jaxquad.logs import _log_table
+    from jaxquad.sysid.logs import _log_table
 
     return _log_table(log)
 

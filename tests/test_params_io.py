@@ -25,7 +25,7 @@ from hypothesis import HealthCheck, given, settings
 import jaxquad
 from jaxquad.errors import UserError
 from jaxquad.io import controls_to_steps, read_controls, read_csv_table, read_init
-from jaxquad.params import (
+from jaxquad.multirotor.params import (
     Terms,
     load_params,
     params_from_dict,

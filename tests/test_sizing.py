@@ -15,7 +15,7 @@ import pytest
 import jaxquad
 from jaxquad.cli import main
 from jaxquad.errors import UserError
-from jaxquad.motor import (
+from jaxquad.extras.motor import (
     RPM_PER_VOLT,
     battery_energy,
     electrical_energy,
@@ -29,7 +29,7 @@ from jaxquad.motor import (
     motor_voltage,
     rotor_electrical_power,
 )
-from jaxquad.sizing import (
+from jaxquad.extras.sizing import (
     disk_area,
     figure_of_merit,
     hover_induced_velocity,

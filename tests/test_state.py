@@ -114,7 +114,7 @@ def test_unstack_splits_each_array_once_per_trace():
     """Within split_components an array taken apart twice in one trace gives the same
     components (one split); a branch, another trace, splits for itself (no leaked tracer);
     values and gradients are those of indexing."""
-    from jaxquad._components import split_components, splitting_components, unstack
+    from jaxquad.fast.components import split_components, splitting_components, unstack
 
     a = jnp.asarray(np.random.default_rng(3).normal(0.0, 1.0, (3, 5)))
 

@@ -27,7 +27,7 @@ import jaxquad
 from jaxquad import sysid
 from jaxquad.cli import main
 from jaxquad.errors import UserError
-from jaxquad.flights import NoiseModel, add_noise, generate_flight
+from jaxquad.sysid.flights import NoiseModel, add_noise, generate_flight
 
 PRIOR = jaxquad.preset("seed004")
 FACTORS = {"k_thrust": 0.6, "k_torque": 1.8, "Ixx": 0.55, "Iyy": 0.8, "Izz": 1.9}
@@ -98,9 +98,9 @@ def test_noise_model(flight):
     noisy = add_noise(flight, NoiseModel(), 0)
     assert np.std(noisy.pos - flight.pos) == pytest.approx(2e-3, rel=0.05)
     assert np.std(noisy.rotor_speed - flight.rotor_speed) == pytest.approx(2.0, rel=0.05)
-    rel = jax.vmap(lambda a, b: jaxquad.quat_multiply(jaxquad.state.quat_conjugate(a), b))(
-        jnp.asarray(flight.quat), jnp.asarray(noisy.quat)
-    )
+    rel = jax.vmap(
+        lambda a, b: jaxquad.quat_multiply(jaxquad.multirotor.state.quat_conjugate(a), b)
+    )(jnp.asarray(flight.quat), jnp.asarray(noisy.quat))
     assert np.std(2 * np.asarray(rel)[:, :3]) == pytest.approx(np.radians(0.2), rel=0.05)
 
 

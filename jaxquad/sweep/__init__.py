@@ -40,11 +40,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.control import CONTROLLERS, make_controller, sample_and_hold
-from jaxquad.dynamics import hover_state
 from jaxquad.errors import UserError
 from jaxquad.integrate import COMPILER_OPTIONS, TABLEAUS, batch_rollout, is_finite
 from jaxquad.io import _atomic_write
-from jaxquad.params import (
+from jaxquad.multirotor.dynamics import hover_state
+from jaxquad.multirotor.params import (
     PRESETS,
     Params,
     params_from_dict,
@@ -54,8 +54,8 @@ from jaxquad.params import (
     toml_value,
     validate_dict,
 )
-from jaxquad.policy import Policy
-from jaxquad.rotors import saturate
+from jaxquad.multirotor.policy import Policy
+from jaxquad.multirotor.rotors import saturate
 
 __all__ = [
     "Study",

@@ -15,9 +15,9 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
-from jaxquad.params import Params
-from jaxquad.policy import Policy
-from jaxquad.rotors import hover_speed
+from jaxquad.multirotor.params import Params
+from jaxquad.multirotor.policy import Policy
+from jaxquad.multirotor.rotors import hover_speed
 
 __all__ = ["PiecewisePolicy", "seed004_scenario", "scenario", "SCENARIOS"]
 

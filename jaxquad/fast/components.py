@@ -1,7 +1,7 @@
 """How the vector helpers take an array apart into its components: part of the fast layer.
 
 The physics takes vectors apart with `unstack` (``x, y, z = unstack(v)``), which is
-indexing. The fast layer of the rollout (`jaxquad._fast`) traces the derivative code of a
+indexing. The fast layer of the rollout (`jaxquad.fast`) traces the derivative code of a
 step within `split_components`, where `unstack` takes each array apart with one `lax.split`,
 once per array and trace: the same values, and derivative code that transposes to few large
 kernels.

@@ -44,12 +44,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxquad.dynamics import dynamics, hover_state
-from jaxquad.flatness import body_frame, inverse_dynamics
-from jaxquad.params import Params, Terms
-from jaxquad.policy import Policy
-from jaxquad.rotors import allocation_matrix, hover_speed
-from jaxquad.state import (
+from jaxquad.multirotor.dynamics import dynamics, hover_state
+from jaxquad.multirotor.params import Params, Terms
+from jaxquad.multirotor.policy import Policy
+from jaxquad.multirotor.rotors import allocation_matrix, hover_speed
+from jaxquad.multirotor.state import (
     State,
     cross,
     matrix_to_quat,
@@ -57,8 +56,9 @@ from jaxquad.state import (
     quat_multiply,
     quat_to_matrix,
 )
-from jaxquad.state import matvec as _matvec3
-from jaxquad.trajectory import FlatOutput, Hover
+from jaxquad.multirotor.state import matvec as _matvec3
+from jaxquad.trajectory.flatness import body_frame, inverse_dynamics
+from jaxquad.trajectory.polynomial import FlatOutput, Hover
 
 __all__ = [
     "Mixer",

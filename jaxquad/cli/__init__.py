@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import NoReturn
 
-from jaxquad.cli_options import add_vehicle_options, load_vehicle, number, whole_steps
+from jaxquad.cli.options import add_vehicle_options, load_vehicle, number, whole_steps
 from jaxquad.errors import UserError
 
 __all__ = ["main"]
@@ -98,12 +98,12 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     pre.set_defaults(func=_cmd_presets)
 
-    from jaxquad.cli_seed import add_ground_parser, add_size_parser
+    from jaxquad.cli.seed import add_ground_parser, add_size_parser
 
     add_ground_parser(sub)
     add_size_parser(sub)
 
-    from jaxquad.cli_track import add_track_parser
+    from jaxquad.cli.track import add_track_parser
 
     add_track_parser(sub)
 
@@ -115,7 +115,7 @@ def _build_parser() -> argparse.ArgumentParser:
 
     add_identify_parser(sub)
 
-    from jaxquad.cli_sweep import add_sweep_parser
+    from jaxquad.cli.sweep import add_sweep_parser
 
     add_sweep_parser(sub)
     return parser
@@ -139,7 +139,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from jaxquad.dynamics import hover_state
+    from jaxquad.control.scenarios import scenario
     from jaxquad.integrate import is_finite, rollout
     from jaxquad.io import (
         controls_to_steps,
@@ -149,7 +149,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         trajectory_table,
         write_trajectory,
     )
-    from jaxquad.scenarios import scenario
+    from jaxquad.multirotor.dynamics import hover_state
 
     # float32 unless --x64, also where the calling process has enabled x64 itself.
     params = load_vehicle(args, dtype=jnp.float64 if args.x64 else jnp.float32)
@@ -221,7 +221,7 @@ _CLOSED_LOOP_OPTIONS = ("trajectory", "radius", "height", "center", "start", "en
 
 def _add_closed_loop_options(sim: argparse.ArgumentParser) -> None:
     """`simulate` options of the closed loop; the trajectory options are those of `track`."""
-    from jaxquad.cli_options import vector
+    from jaxquad.cli.options import vector
 
     group = sim.add_argument_group(
         "closed loop (with --controller)",
@@ -278,7 +278,7 @@ def _closed_loop(args: argparse.Namespace, params):
         cx, cy = args.center or (0.0, 0.0)
         reference = traj.hover((cx, cy, args.height or 0.0), args.duration, dtype=dtype)
     else:
-        from jaxquad.cli_track import build_trajectory, check_kind
+        from jaxquad.cli.track import build_trajectory, check_kind
 
         kind = check_kind(args)
         if args.controller in ("pd", "lqr"):
@@ -312,7 +312,7 @@ def _closed_loop(args: argparse.Namespace, params):
 def _cmd_presets(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from jaxquad.params import PRESETS, preset
+    from jaxquad.multirotor.params import PRESETS, preset
 
     print(f"{'name':<12} {'rotors':>6} {'mass kg':>8}  source")
     for name, (_, source) in PRESETS.items():
@@ -340,7 +340,3 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("jaxquad: interrupted", file=sys.stderr)
         return 130
-
-
-if __name__ == "__main__":
-    sys.exit(main())

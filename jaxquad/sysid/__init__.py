@@ -45,10 +45,16 @@ import numpy as np
 
 from jaxquad.errors import UserError
 from jaxquad.integrate import COMPILER_OPTIONS, step
-from jaxquad.logs import ROTOR_UNITS, FlightLog, read_log
-from jaxquad.params import Params, params_to_dict, write_params_toml
-from jaxquad.rotors import body_wrench, effective_rotor_speed, hover_speed
-from jaxquad.state import State, normalize_quat, quat_conjugate, quat_multiply, quat_to_matrix
+from jaxquad.multirotor.params import Params, params_to_dict, write_params_toml
+from jaxquad.multirotor.rotors import body_wrench, effective_rotor_speed, hover_speed
+from jaxquad.multirotor.state import (
+    State,
+    normalize_quat,
+    quat_conjugate,
+    quat_multiply,
+    quat_to_matrix,
+)
+from jaxquad.sysid.logs import ROTOR_UNITS, FlightLog, read_log
 
 __all__ = [
     "FIT_GROUPS",
@@ -1526,7 +1532,7 @@ def _finite(obj):
 
 def plot_fit(result: FitResult, logs: Sequence[FlightLog], path: str | Path) -> None:
     """Measured against predicted states of the first log, and the loss per iteration."""
-    from jaxquad.logs import _euler_of
+    from jaxquad.sysid.logs import _euler_of
 
     try:
         import matplotlib
@@ -1629,7 +1635,7 @@ class _Progress:
 
 def add_identify_parser(sub: Any) -> None:
     """Add the `identify` subcommand to an argparse subparsers object."""
-    from jaxquad.cli_options import integer, number
+    from jaxquad.cli.options import integer, number
 
     p = sub.add_parser(
         "identify",
@@ -1715,7 +1721,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         raise UserError(f"--plot {args.plot}: plot file must end in .png")
     names = fit_names(args.fit)
     jax.config.update("jax_enable_x64", True)
-    from jaxquad.params import PRESETS, load_params, preset
+    from jaxquad.multirotor.params import PRESETS, load_params, preset
 
     if args.params is not None:
         params = load_params(args.params, dtype=jnp.float64)

@@ -8,7 +8,7 @@ d(roll, pitch, yaw)/dt = W(roll, pitch) omega (Luukkonen 2011, equations (1)-(2)
 
 `dynamics` composes named stages, each a function of one vehicle: the rotation, the body
 velocity, the wrench (`jaxquad.rotors`), the accelerations and the attitude rate.
-`batch_rollout` composes the same stages in its fast layer (`jaxquad._fast`).
+`batch_rollout` composes the same stages in its fast layer (`jaxquad.fast`).
 """
 
 from __future__ import annotations
@@ -16,10 +16,15 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxquad._components import unstack
-from jaxquad.params import Params
-from jaxquad.rotors import effective_rotor_speed, hover_speed, motor_derivative, wrench_parts
-from jaxquad.state import (
+from jaxquad.fast.components import unstack
+from jaxquad.multirotor.params import Params
+from jaxquad.multirotor.rotors import (
+    effective_rotor_speed,
+    hover_speed,
+    motor_derivative,
+    wrench_parts,
+)
+from jaxquad.multirotor.state import (
     EulerState,
     State,
     column,

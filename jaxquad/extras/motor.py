@@ -29,9 +29,9 @@ import jax
 import jax.numpy as jnp
 
 from jaxquad.errors import UserError
-from jaxquad.params import Params
-from jaxquad.rotors import hover_speed
-from jaxquad.state import State
+from jaxquad.multirotor.params import Params
+from jaxquad.multirotor.rotors import hover_speed
+from jaxquad.multirotor.state import State
 
 __all__ = [
     "BrushlessMotor",

@@ -3,7 +3,7 @@
 An integrator is a Butcher tableau; one stepper serves them all (`jaxquad._rk`). After each
 step the quaternion is renormalised and, for instant rotors, the rotor speeds are set to the
 saturated command that acted at the end of the step. The rollouts run the plain physics
-through the fast layer (`jaxquad._fast`): the same values as ``jax.vmap`` of a plain scan.
+through the fast layer (`jaxquad.fast`): the same values as ``jax.vmap`` of a plain scan.
 """
 
 from __future__ import annotations
@@ -16,19 +16,20 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from jaxquad import _fast, _xla_flags
-from jaxquad._fast import (
+from jaxquad import _xla_flags
+from jaxquad import fast as _fast
+from jaxquad.fast import (
     DEFAULT_CHUNK,
     DERIVATIVE_CHUNK,
     DERIVATIVES,
     SMALL_LOOP_CHUNK,
     params_axes,
 )
-from jaxquad._rk import TABLEAUS, Tableau, tableau
-from jaxquad.dynamics import inverse_inertia
-from jaxquad.params import Params
-from jaxquad.policy import Policy, as_policy
-from jaxquad.state import EulerState, State
+from jaxquad.integrate.rk import TABLEAUS, Tableau, tableau
+from jaxquad.multirotor.dynamics import inverse_inertia
+from jaxquad.multirotor.params import Params
+from jaxquad.multirotor.policy import Policy, as_policy
+from jaxquad.multirotor.state import EulerState, State
 
 __all__ = [
     "COMPILER_OPTIONS",
@@ -105,7 +106,7 @@ def step(
         def fn(tt, s):
             return held
 
-    return _fast._plain_step(params, inverse_inertia(params), state, fn, t, dt, method_)
+    return _fast.plain_step(params, inverse_inertia(params), state, fn, t, dt, method_)
 
 
 def rollout(
@@ -161,7 +162,7 @@ def rollout(
             raise ValueError(f"steps={steps} but commands has {n} rows")
         steps, policy = n, None
     _fast.save_every(save, steps)
-    return _fast._rollout(
+    return _fast.scan_rollout_jit(
         params,
         state0,
         cmd,
@@ -172,7 +173,7 @@ def rollout(
         save=save,
         steps=steps,
         memory=bool(return_memory),
-        derivative=_fast._derivative_rule(derivative, policy, state0, t0, dt, batched=False),
+        derivative=_fast.derivative_rule(derivative, policy, state0, t0, dt, batched=False),
     )
 
 
@@ -236,17 +237,17 @@ def batch_rollout(
     _fast.save_every(save, steps)
     _xla_flags.warn_if_missing()
     run = functools.partial(
-        _fast._batch_rollout,
+        _fast.run_batch,
         method=method,
         save=save,
         steps=steps,
-        chunk=_fast._forward_chunk(chunk),
+        chunk=_fast.forward_chunk(chunk),
         memory=bool(return_memory),
-        derivative=_fast._derivative_rule(derivative, policy, state0, t0, dt, batched=True),
+        derivative=_fast.derivative_rule(derivative, policy, state0, t0, dt, batched=True),
     )
-    placed = _fast._batch_mesh(mesh, state0)
+    placed = _fast.batch_mesh(mesh, state0)
     if placed is not None:
-        run = _fast._over_devices(run, *placed, params, state0, cmd, policy)
+        run = _fast.over_devices(run, *placed, params, state0, cmd, policy)
     return run(params, state0, cmd, policy, dt, t0)
 
 

@@ -8,9 +8,9 @@ from typing import Any
 
 import jax
 
-from jaxquad.params import Params
-from jaxquad.rotors import saturate
-from jaxquad.state import EulerState, State, normalize_quat
+from jaxquad.multirotor.params import Params
+from jaxquad.multirotor.rotors import saturate
+from jaxquad.multirotor.state import EulerState, State, normalize_quat
 
 __all__ = ["Tableau", "TABLEAUS", "tableau", "rk_step", "finish_step"]
 

@@ -118,7 +118,7 @@ def add_vehicle_options(parser: argparse.ArgumentParser) -> None:
 
 def load_vehicle(args: argparse.Namespace, dtype: Any = None):
     """The vehicle of `add_vehicle_options` (default: the seed004 preset)."""
-    from jaxquad.params import PRESETS, load_params, preset
+    from jaxquad.multirotor.params import PRESETS, load_params, preset
 
     if args.params is not None:
         return load_params(args.params, dtype=dtype)

@@ -19,7 +19,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from jaxquad._components import unstack
+from jaxquad.fast.components import unstack
 
 __all__ = [
     "State",

@@ -7,7 +7,7 @@ import os
 import sys
 from pathlib import Path
 
-from jaxquad.cli_options import integer, number
+from jaxquad.cli.options import integer, number
 from jaxquad.errors import UserError
 
 __all__ = ["add_sweep_parser"]
@@ -111,7 +111,7 @@ def _initialize_distributed(args: argparse.Namespace) -> None:
 
 
 def _study(args: argparse.Namespace):
-    from jaxquad.params import PRESETS
+    from jaxquad.multirotor.params import PRESETS
     from jaxquad.sweep import default_study, load_study
 
     stored = args.out / "study.toml"

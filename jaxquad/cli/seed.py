@@ -12,7 +12,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from jaxquad.cli_options import integer, number
+from jaxquad.cli.options import integer, number
 from jaxquad.errors import UserError
 
 __all__ = ["add_ground_parser", "add_size_parser"]
@@ -144,7 +144,7 @@ def add_ground_parser(sub: Any) -> None:
 
 
 def _car_values(args: argparse.Namespace) -> dict[str, float]:
-    from jaxquad.ground import LECTURE_CAR, validate_car
+    from jaxquad.extras.ground import LECTURE_CAR, validate_car
 
     values: dict[str, float] = dict(LECTURE_CAR) if args.preset == "lecture" else {}
     for field, option in _CAR_OPTIONS.items():
@@ -238,7 +238,7 @@ def _cmd_ground(args: argparse.Namespace) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from jaxquad.ground import CarCommand, car_state, make_car, ramp_schedule, simulate_car
+    from jaxquad.extras.ground import CarCommand, car_state, make_car, ramp_schedule, simulate_car
     from jaxquad.io import _atomic_write
 
     dts, accels = ramp_schedule(speed, accel, until, duration, args.dt)
@@ -407,7 +407,7 @@ def _cmd_size(args: argparse.Namespace) -> int:
 
     import jax
 
-    from jaxquad.sizing import size_multirotor
+    from jaxquad.extras.sizing import size_multirotor
 
     with jax.enable_x64(True):
         sizing = size_multirotor(

@@ -11,8 +11,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxquad._components import unstack
-from jaxquad.params import Params
+from jaxquad.fast.components import unstack
+from jaxquad.multirotor.params import Params
 
 __all__ = [
     "saturate",

@@ -42,11 +42,11 @@ import jax
 import jax.numpy as jnp
 
 from jaxquad.integrate import TABLEAUS
-from jaxquad.params import Params, Terms
-from jaxquad.policy import Policy
-from jaxquad.rotors import allocation_matrix, body_wrench
-from jaxquad.state import State, matrix_to_euler, matrix_to_quat
-from jaxquad.trajectory import FlatOutput, Trajectory, derivatives
+from jaxquad.multirotor.params import Params, Terms
+from jaxquad.multirotor.policy import Policy
+from jaxquad.multirotor.rotors import allocation_matrix, body_wrench
+from jaxquad.multirotor.state import State, matrix_to_euler, matrix_to_quat
+from jaxquad.trajectory.polynomial import FlatOutput, Trajectory, derivatives
 
 __all__ = [
     "InverseDynamics",

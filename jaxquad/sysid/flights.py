@@ -22,13 +22,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxquad.dynamics import hover_state
 from jaxquad.integrate import rollout
-from jaxquad.logs import FlightLog
-from jaxquad.params import Params
-from jaxquad.policy import Policy
-from jaxquad.rotors import allocation_matrix, body_wrench, effective_rotor_speed, hover_speed
-from jaxquad.state import quat_to_euler, quat_to_matrix
+from jaxquad.multirotor.dynamics import hover_state
+from jaxquad.multirotor.params import Params
+from jaxquad.multirotor.policy import Policy
+from jaxquad.multirotor.rotors import (
+    allocation_matrix,
+    body_wrench,
+    effective_rotor_speed,
+    hover_speed,
+)
+from jaxquad.multirotor.state import quat_to_euler, quat_to_matrix
+from jaxquad.sysid.logs import FlightLog
 
 __all__ = ["NoiseModel", "SetpointFlyer", "add_noise", "generate_flight", "make_flyer"]
 

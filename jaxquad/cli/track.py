@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from jaxquad.cli_options import add_vehicle_options, load_vehicle, number, vector, whole_steps
+from jaxquad.cli.options import add_vehicle_options, load_vehicle, number, vector, whole_steps
 from jaxquad.errors import UserError
 
 __all__ = ["add_track_parser"]
@@ -202,8 +202,8 @@ def _cmd_track(args: argparse.Namespace) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from jaxquad.flatness import feedforward_table
     from jaxquad.io import trajectory_columns, trajectory_table, write_trajectory
+    from jaxquad.trajectory.flatness import feedforward_table
 
     params = load_vehicle(args, dtype=jnp.float64)
     trajectory, duration = build_trajectory(args, kind)

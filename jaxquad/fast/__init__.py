@@ -1,0 +1,52 @@
+"""The fast layer of the rollout: how the plain one-vehicle physics of `jaxquad.multirotor` runs
+fast for many vehicles. Everything here serves every term and policy alike, composing the
+same stages:
+
+- `dynamics`: the stages with optimization barriers around values several parts of a stage
+  share, and the plain and packed Runge-Kutta steps;
+- `scan`: the step loop (`lax.scan`) and the block sizes of the forward pass;
+- `batch`: the component-first layout (each state component a contiguous row of vehicles, so
+  the step vectorises across them), block after block so each block stays in cache;
+- `policy`: policies evaluated for a block, with memory shared by all vehicles kept unbatched;
+- `devices`: batches split over a mesh's devices;
+- `derivative`: the derivative rule (each step recomputed in the reverse pass, its derivative
+  code traced with block-wide parameters and the components taken apart, `components`).
+
+Every path gives the values of ``jax.vmap`` of the plain code to rounding (tests/test_fast.py);
+the measurements behind each choice are in benchmarks/RESULTS.md.
+"""
+
+from jaxquad.fast.batch import DERIVATIVE_CHUNK, run_batch, to_batch_last
+from jaxquad.fast.derivative import DERIVATIVES, ROTOR_SCALARS, derivative_rule
+from jaxquad.fast.devices import batch_mesh, over_devices
+from jaxquad.fast.dynamics import fast_dynamics, plain_step, stage_derivative
+from jaxquad.fast.policy import BatchLastPolicy
+from jaxquad.fast.scan import (
+    DEFAULT_CHUNK,
+    SMALL_LOOP_CHUNK,
+    forward_chunk,
+    params_axes,
+    save_every,
+    scan_rollout_jit,
+)
+
+__all__ = [
+    "DEFAULT_CHUNK",
+    "DERIVATIVES",
+    "DERIVATIVE_CHUNK",
+    "ROTOR_SCALARS",
+    "SMALL_LOOP_CHUNK",
+    "BatchLastPolicy",
+    "batch_mesh",
+    "derivative_rule",
+    "fast_dynamics",
+    "forward_chunk",
+    "over_devices",
+    "params_axes",
+    "plain_step",
+    "run_batch",
+    "save_every",
+    "scan_rollout_jit",
+    "stage_derivative",
+    "to_batch_last",
+]

@@ -1,0 +1,177 @@
+"""Batch rollouts: blocks of vehicles in the component-first layout (vehicles on the last axis),
+run block after block and over devices."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from jaxquad.fast.derivative import with_derivatives_of
+from jaxquad.fast.policy import BatchLastPolicy
+from jaxquad.fast.scan import LANES, params_axes, scan_rollout, wrench_depends_on_state
+from jaxquad.multirotor.params import Params, leaf_ndims
+
+Array = jax.Array
+
+
+def to_batch_last(params: Params) -> Params:
+    """Params with the batch axis last: batched leaves (N, ...) -> (..., N); shared leaves gain
+    a trailing axis of length 1, so every leaf broadcasts against (components, N) arrays."""
+    ndims = leaf_ndims()
+    leaves = {}
+    for name, nd in ndims.items():
+        leaf = getattr(params, name)
+        leaves[name] = jnp.moveaxis(leaf, 0, -1) if leaf.ndim > nd else leaf[..., None]
+    return Params(**leaves, terms=params.terms)
+
+
+def block_rollout(
+    params, state0, commands, policy, dt, t0, *, method, save, steps, memory, derivative, rule
+):
+    """One block of vehicles in the component-first layout (leading batch axis in and out).
+    derivative: the block is traced for its derivatives (see `run_batch`); rule: the
+    derivative strategy ("recompute" or "direct")."""
+    # Inside the scan every array is component-first with the vehicles on the last axis, so
+    # each component is a contiguous row of vehicles and the step vectorises across them.
+    state = jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), state0)
+    if commands is not None:
+        commands = jnp.moveaxis(jnp.asarray(commands), 0, -1)  # (T, R, N)
+    if policy is not None:
+        dtype = state0.pos.dtype
+        policy = BatchLastPolicy.of(policy, state, jnp.asarray(t0, dtype), jnp.asarray(dt, dtype))
+    out = scan_rollout(
+        to_batch_last(params),
+        state,
+        commands,
+        policy,
+        dt,
+        t0,
+        method=method,
+        save=save,
+        steps=steps,
+        memory=memory,
+        derivative=rule,
+        # A command array with a wrench of the command alone: the wrench is the same at
+        # every stage of a step and the plain step computes it once; otherwise the packed
+        # step (measured faster in both cases). Derivatives take the plain step: the packed
+        # one's concatenated stages transpose to slow kernels (benchmarks/RESULTS.md).
+        packed=not derivative and (policy is not None or wrench_depends_on_state(params)),
+        vehicles=jax.tree.leaves(state0)[0].shape[0],
+    )
+    if memory and policy is not None:
+        states, final = out
+        out = (states, policy.per_vehicle(final, jax.tree.leaves(state0)[0].shape[0]))
+    return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), out)
+
+
+# Reverse mode prefers wide blocks (benchmarks/RESULTS.md), and storing each step's state
+# costs the same memory whatever the blocks, so derivatives run in blocks of at least this.
+DERIVATIVE_CHUNK = 4096
+
+
+@functools.partial(
+    jax.jit, static_argnames=("method", "save", "steps", "chunk", "memory", "derivative")
+)
+def run_batch(
+    params, state0, commands, policy, dt, t0, *, method, save, steps, chunk, memory, derivative
+):
+    run = functools.partial(
+        blocked_rollout, method=method, save=save, steps=steps, memory=memory, rule=derivative
+    )
+    if derivative == "direct":
+        return run(params, state0, commands, policy, dt, t0, chunk=chunk)
+    # The forward blocks are never differentiated themselves, so they may read the inputs
+    # in place (see blocked_rollout); derivatives run on blocks of their own.
+    forward = functools.partial(run, chunk=chunk, in_place=True)
+    derivative_chunk = None if chunk is None else max(chunk, DERIVATIVE_CHUNK)
+    derivative = functools.partial(run, chunk=derivative_chunk, derivative=True)
+    return with_derivatives_of(forward, derivative)(params, state0, commands, policy, dt, t0)
+
+
+def blocked_rollout(
+    params,
+    state0,
+    commands,
+    policy,
+    dt,
+    t0,
+    *,
+    method,
+    save,
+    steps,
+    memory,
+    chunk,
+    rule="recompute",
+    in_place=False,
+    derivative=False,
+):
+    """Blocks of `chunk` vehicles, one after another, so each block's working set stays in
+    cache for the whole scan. Every block holds `chunk` real vehicles (each vehicle's result
+    then comes from the same compiled code whatever N):
+    - in_place: block b reads vehicles min(b chunk, N - chunk) ... + chunk of the inputs with a
+      dynamic slice (the last block repeats some vehicles of the one before it when chunk does
+      not divide N). No copy of the inputs, whose padding is a large share of the time for
+      large N; a dynamic slice of a closed-over array transposes to an update of
+      the whole array per block, so only for code that is not differentiated.
+    - otherwise: the inputs padded with copies of the last vehicle and cut into blocks.
+    """
+    run = functools.partial(
+        block_rollout,
+        method=method,
+        save=save,
+        steps=steps,
+        memory=memory,
+        derivative=derivative,
+        rule=rule,
+    )
+    n = jax.tree.leaves(state0)[0].shape[0]
+    axes = params_axes(params)
+    batched = {k: getattr(params, k) for k in leaf_ndims() if getattr(axes, k) == 0}
+    inputs = (batched, state0, None if commands is None else jnp.asarray(commands))
+
+    def one_block(block):
+        leaves, state, cmd = block
+        return run(params.replace(**leaves, terms=params.terms), state, cmd, policy, dt, t0)
+
+    def padded(x, width):  # copies of the last vehicle up to `width`
+        return jnp.concatenate([x, jnp.repeat(x[-1:], width - n, axis=0)]) if width > n else x
+
+    if chunk is None or n <= chunk:
+        # A block of 8 or more vehicles, not a multiple of the 16 float32 lanes of a 512-bit
+        # vector, is padded to one: its vector loops then need no remainder loop, which
+        # compiles faster (benchmarks/RESULTS.md).
+        width = -(-n // LANES) * LANES
+        if chunk is None or n < LANES // 2 or width == n or width > chunk:
+            return run(params, state0, commands, policy, dt, t0)
+        out = one_block(jax.tree.map(lambda x: padded(x, width), inputs))
+        return jax.tree.map(lambda x: x[:n], out)
+
+    blocks = -(-n // chunk)
+
+    if in_place:
+        tail = n - (blocks - 1) * chunk  # vehicles of the last block not in the one before
+
+        def one(start):
+            take = functools.partial(
+                jax.lax.dynamic_slice_in_dim, start_index=start, slice_size=chunk
+            )
+            return one_block(jax.tree.map(take, inputs))
+
+        starts = jnp.minimum(jnp.arange(blocks) * chunk, n - chunk)
+        out = jax.lax.map(one, starts)
+
+        def assemble(x):
+            if tail == chunk:
+                return x.reshape((n,) + x.shape[2:])
+            head = x[:-1].reshape(((blocks - 1) * chunk,) + x.shape[2:])
+            return jnp.concatenate([head, x[-1, chunk - tail :]])
+
+        return jax.tree.map(assemble, out)
+
+    def split(x):
+        return padded(x, blocks * chunk).reshape((blocks, chunk) + x.shape[1:])
+
+    out = jax.lax.map(one_block, jax.tree.map(split, inputs))
+    return jax.tree.map(lambda x: x.reshape((blocks * chunk,) + x.shape[2:])[:n], out)

@@ -1,0 +1,70 @@
+"""Batches over several devices: the mesh to split the vehicles over and the `shard_map` that
+runs each device's share."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxquad.fast.scan import params_axes
+from jaxquad.multirotor.params import Params, leaf_ndims
+
+Array = jax.Array
+
+
+def batch_mesh(mesh: Any, state0: Any) -> tuple[Any, tuple[str, ...]] | None:
+    """(mesh, axis names) to split the vehicles over, or None for one device: the `mesh`
+    argument (all its axes), else the mesh in context (`jax.set_mesh`), else the mesh and
+    axes that split the first axis of an eager `state0`'s `NamedSharding`."""
+    if mesh is not None:
+        if not isinstance(mesh, (jax.sharding.Mesh, jax.sharding.AbstractMesh)):
+            raise TypeError(f"mesh must be a jax.sharding.Mesh, got {type(mesh).__name__}")
+        return (mesh, tuple(mesh.axis_names)) if mesh.size > 1 else None
+    context = jax.sharding.get_abstract_mesh()
+    if not context.empty and context.size > 1:
+        return context, tuple(context.axis_names)
+    leaf = jax.tree.leaves(state0)[0]
+    sharding = getattr(leaf, "sharding", None)
+    if isinstance(leaf, jax.core.Tracer) or not isinstance(sharding, jax.sharding.NamedSharding):
+        return None
+    first = sharding.spec[0] if len(sharding.spec) else None
+    if first is None or sharding.mesh.size == 1:
+        return None
+    axes = (first,) if isinstance(first, str) else tuple(first)
+    if int(np.prod([sharding.mesh.shape[a] for a in axes])) == 1:
+        return None
+    return sharding.mesh, axes
+
+
+def over_devices(run, mesh, axes, params, state0, commands, policy):
+    """`run` under `jax.shard_map`: batched leaves split over `axes`, the rest replicated."""
+    from jax.sharding import PartitionSpec
+
+    split, whole = PartitionSpec(axes), PartitionSpec()
+    count = int(np.prod([mesh.shape[a] for a in axes]))
+    n = jax.tree.leaves(state0)[0].shape[0]
+    if n % count:
+        raise ValueError(
+            f"batch_rollout: {n} vehicles do not split evenly over the {count} devices of the "
+            "mesh (pad the batch to a multiple)"
+        )
+    axes_of = params_axes(params)
+    param_specs = Params(
+        **{k: split if getattr(axes_of, k) == 0 else whole for k in leaf_ndims()},
+        terms=params.terms,
+    )
+    in_specs = (param_specs, split, whole if commands is None else split, whole, whole, whole)
+    sharded = jax.shard_map(
+        run, mesh=mesh, in_specs=in_specs, out_specs=split, axis_names=set(axes), check_vma=False
+    )
+
+    def call(params, state0, commands, policy, dt, t0):
+        dtype = state0.pos.dtype
+        return sharded(
+            params, state0, commands, policy, jnp.asarray(dt, dtype), jnp.asarray(t0, dtype)
+        )
+
+    return call

@@ -1,0 +1,117 @@
+"""Policies in the component-first layout: a policy written for one vehicle evaluated for a
+block, with the memory that is the same for every vehicle (a shared sample clock) kept
+unbatched, found by a dependence pass over the policy's jaxpr."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from jax.extend.core import Literal
+
+from jaxquad.multirotor.policy import Policy
+
+Array = jax.Array
+
+
+def flow(jaxpr: Any, flags: list[bool]) -> list[bool]:
+    """Which outputs of `jaxpr` depend on the inputs that `flags` marks. An equation with a
+    marked input marks all its outputs, except a `cond` with an unmarked predicate and a
+    nested jit, whose outputs follow their own jaxprs."""
+    marked = {v for v, flag in zip(jaxpr.invars, flags, strict=True) if flag}
+
+    def hit(v):
+        return not isinstance(v, Literal) and v in marked
+
+    for eqn in jaxpr.eqns:
+        ins = [hit(v) for v in eqn.invars]
+        if not any(ins):
+            continue
+        outs = [True] * len(eqn.outvars)
+        if eqn.primitive.name == "cond" and not ins[0]:
+            outs = [False] * len(eqn.outvars)
+            for branch in eqn.params["branches"]:
+                outs = [a or b for a, b in zip(outs, flow(branch.jaxpr, ins[1:]), strict=True)]
+        elif eqn.primitive.name in ("pjit", "jit") and "jaxpr" in eqn.params:
+            outs = flow(eqn.params["jaxpr"].jaxpr, ins)
+        marked.update(v for v, out in zip(eqn.outvars, outs, strict=True) if out)
+    return [hit(v) for v in jaxpr.outvars]
+
+
+def depends(fn: Callable[..., Any], args: tuple, on: list[bool]) -> list[bool]:
+    """For each output leaf of fn(*args), whether it depends on the input leaves that `on`
+    flags (one flag per leaf of args)."""
+    leaves, tree = jax.tree.flatten(args)
+    jaxpr = jax.make_jaxpr(lambda *xs: fn(*jax.tree.unflatten(tree, xs)))(*leaves).jaxpr
+    return flow(jaxpr, on)
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchLastPolicy(Policy):
+    """A per-vehicle policy applied to the component-first batch layout: vmap over the last
+    axis of every state leaf and of the memory leaves that differ between vehicles.
+
+    shared: for each memory leaf, whether it is the same for every vehicle (it depends on
+    neither the state nor a per-vehicle memory leaf, e.g. the clock of `SampleAndHold`).
+    Such a leaf stays unbatched, so a `lax.cond` on it stays a branch for the whole batch
+    (a held controller is computed only at the steps that sample) instead of becoming a
+    select that computes and discards it for every vehicle at every step.
+    """
+
+    policy: Policy
+    shared: tuple[bool, ...]
+
+    @classmethod
+    def of(cls, policy: Policy, state0: Any, t0: Array, dt: Array) -> BatchLastPolicy:
+        """The wrapper of `policy` for a batch-last `state0`, with its shared leaves found
+        from one vehicle's init and update."""
+        one = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[:-1], x.dtype), state0)
+        n_state = len(jax.tree.leaves(one))
+        batched = depends(lambda s: policy.init(s, t0), (one,), [True] * n_state)
+        memory = jax.eval_shape(policy.init, one, t0)
+        while True:
+            on = batched + [True] * n_state + [False, False]
+            after = depends(lambda m, s, t, h: policy.update(m, t, s, h), (memory, one, t0, dt), on)
+            grown = [a or b for a, b in zip(batched, after, strict=True)]
+            if grown == batched:
+                return cls(policy, tuple(not b for b in batched))
+            batched = grown
+
+    def _axes(self, memory):
+        flat, tree = jax.tree.flatten(memory)
+        return jax.tree.unflatten(tree, [None if s else -1 for s in self.shared])
+
+    def init(self, state0, t0):
+        one = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[:-1], x.dtype), state0)
+        memory = jax.eval_shape(self.policy.init, one, t0)
+        return jax.vmap(lambda s: self.policy.init(s, t0), in_axes=-1, out_axes=self._axes(memory))(
+            state0
+        )
+
+    def update(self, memory, t, state, dt):
+        def one(m, s):
+            return self.policy.update(m, t, s, dt)
+
+        axes = self._axes(memory)
+        return jax.vmap(one, in_axes=(axes, -1), out_axes=axes)(memory, state)
+
+    def __call__(self, memory, t, state):
+        def one(m, s):
+            return self.policy(m, t, s)
+
+        return jax.vmap(one, in_axes=(self._axes(memory), -1), out_axes=-1)(memory, state)
+
+    def per_vehicle(self, memory, n: int):
+        """The memory with every leaf carrying the vehicles on its last axis."""
+        flat, tree = jax.tree.flatten(memory)
+        wide = [
+            jnp.broadcast_to(x[..., None], x.shape + (n,)) if s else x
+            for x, s in zip(flat, self.shared, strict=True)
+        ]
+        return jax.tree.unflatten(tree, wide)
+
+
+jax.tree_util.register_dataclass(BatchLastPolicy, data_fields=["policy"], meta_fields=["shared"])
