@@ -22,6 +22,7 @@ from hypothesis import strategies as st
 import jaxquad as jq
 from jaxquad import sweep
 from jaxquad.cli import main
+from jaxquad.sweep import engine, recorder, sampling
 
 # A short study that runs in seconds: 1 s of flight at 2 ms steps.
 SMALL = """
@@ -170,7 +171,7 @@ def test_draws_have_the_study_spread_and_a_valid_start():
     # q = q_yaw(yaw0) (x) q_tilt with a horizontal tilt axis: undoing the yaw leaves qz = 0.
     half = np.radians(s["yaw0"]) / 2
     undo = np.stack([0 * half, 0 * half, -np.sin(half), np.cos(half)], -1)
-    tilt_only = sweep._quat_multiply(undo, s["quat"])
+    tilt_only = sampling._quat_multiply(undo, s["quat"])
     np.testing.assert_allclose(tilt_only[:, 2], 0.0, atol=1e-6)
     assert np.abs(s["yaw0"]).max() <= 30.0 and abs(s["yaw0"].std() - 30 / math.sqrt(3)) < 0.3
     np.testing.assert_array_equal(s["heading_error0"], np.abs(s["yaw0"]))
@@ -191,14 +192,14 @@ def test_flight_statistics_match_the_saved_trajectory(tmp_path, trajectory):
     got = sweep.simulate_vehicles(study)
     s = sweep.sample_vehicles(study)
     nominal = sweep.nominal_vehicle(study)
-    leaves = {k: jnp.asarray(s[k], jnp.float32) for k in sweep._VEHICLE_LEAVES}
+    leaves = {k: jnp.asarray(s[k], jnp.float32) for k in recorder._VEHICLE_LEAVES}
     params = nominal.replace(**leaves)
     state0 = jq.hover_state(params).replace(
         vel=jnp.asarray(s["vel"], jnp.float32),
         quat=jnp.asarray(s["quat"], jnp.float32),
         omega=jnp.asarray(s["omega"], jnp.float32),
     )
-    policy = sweep._controller(study, nominal).policy
+    policy = recorder._controller(study, nominal).policy
     states = jq.batch_rollout(params, state0, policy, study.dt, steps=study.steps)
     t = np.arange(study.steps + 1) * study.dt
     reference = sweep.reference_trajectory(study, jnp.float32)
@@ -299,7 +300,7 @@ def test_run_sweep_writes_its_outputs_and_chunking_changes_nothing(tmp_path):
     m = summary["metrics"]["peak_tilt"]
     assert m["count"] == 1300 - summary["diverged"]["count"]
     assert m["p5"] <= m["p50"] <= m["p95"] <= m["max"]
-    assert summary["drivers"]["peak_tilt"]["driver"] in sweep._REPORTED
+    assert summary["drivers"]["peak_tilt"]["driver"] in engine._REPORTED
     with np.load(tmp_path / "a" / "vehicles.npz") as data:
         assert data["index"].tolist() == list(range(1300))
         assert data["t"].shape == (26,) and data["t"][-1] == pytest.approx(1.0)

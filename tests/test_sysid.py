@@ -27,6 +27,7 @@ import jaxquad
 from jaxquad import sysid
 from jaxquad.cli import main
 from jaxquad.errors import UserError
+from jaxquad.sysid import parameters, prepare, solver
 from jaxquad.sysid.flights import NoiseModel, add_noise, generate_flight
 
 PRIOR = jaxquad.preset("seed004")
@@ -269,12 +270,12 @@ def test_independent_simulator_noisy_pose_only(independent):
 def test_loss_gradients_match_finite_differences(flight):
     """The gradient the optimiser uses (forward-mode Jacobian, reduced per window) against
     central differences of the loss, in the log-space parameters and the start states."""
-    prep = sysid._prepare(flight.replace(accel=None), "zoh")
+    prep = prepare._prepare(flight.replace(accel=None), "zoh")
     windows, _ = sysid.make_windows([prep], 0.4)
     names = FIT
     ref = np.array([TRUTH[n] * 1.02 for n in names])
-    coords = sysid._Coords(names, ref, ref, np.ones(len(names), bool))
-    problem = sysid._Problem(PRIOR, coords, windows, 1, (np.zeros(5), np.zeros(5)))
+    coords = solver._Coords(names, ref, ref, np.ones(len(names), bool))
+    problem = solver._Problem(PRIOR, coords, windows, 1, (np.zeros(5), np.zeros(5)))
     rng = np.random.default_rng(0)
     u = 0.01 * rng.normal(size=len(names))
     z = 0.5 * rng.normal(size=(problem.num_w, 12))
@@ -295,11 +296,11 @@ def test_loss_gradients_match_finite_differences(flight):
 
 def test_shooting_loss_is_the_fitted_loss(flight):
     """The public `shooting_loss(params, windows, z)` is the loss the fit minimises."""
-    prep = sysid._prepare(flight.replace(accel=None), "zoh")
+    prep = prepare._prepare(flight.replace(accel=None), "zoh")
     windows, _ = sysid.make_windows([prep], 0.4)
     ref = np.array([TRUTH[n] for n in FIT])
-    coords = sysid._Coords(FIT, ref, ref, np.ones(len(FIT), bool))
-    problem = sysid._Problem(PRIOR, coords, windows, 1, (np.zeros(5), np.zeros(5)))
+    coords = solver._Coords(FIT, ref, ref, np.ones(len(FIT), bool))
+    problem = solver._Problem(PRIOR, coords, windows, 1, (np.zeros(5), np.zeros(5)))
     u = np.full(len(FIT), 0.01)
     z = np.full((problem.num_w, 12), 0.2)
     params = sysid.with_scalars(PRIOR, {n: TRUTH[n] * np.exp(0.01) for n in FIT})
@@ -320,7 +321,7 @@ def test_extended_model_and_mass(flight):
     assert any("mass is held at its prior" in note for note in result.notes)
     for name in names:
         true = sysid.scalar_value(truth, name)
-        scale = abs(true) if name in sysid._LOG_SPACE else 1e-2 * np.abs(inertia).max()
+        scale = abs(true) if name in parameters._LOG_SPACE else 1e-2 * np.abs(inertia).max()
         if name.startswith("drag"):
             scale = 0.1
         assert abs(result.values[name] - true) < 1e-4 * scale, name
@@ -333,9 +334,9 @@ def test_extended_model_and_mass(flight):
 
 def test_second_fit_does_not_recompile(flight):
     sysid.identify(PRIOR, flight.replace(accel=None), FIT, adam_steps=0, max_iterations=1)
-    before = sysid._linearize._cache_size()
+    before = solver._linearize._cache_size()
     sysid.identify(PRIOR, add_noise(flight, NoiseModel(), 3).replace(accel=None), FIT)
-    assert sysid._linearize._cache_size() == before
+    assert solver._linearize._cache_size() == before
 
 
 # --------------------------------------------------------------------------- refusals

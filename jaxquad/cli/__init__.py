@@ -9,16 +9,14 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 from typing import NoReturn
 
-from jaxquad.cli.options import add_vehicle_options, load_vehicle, number, whole_steps
+from jaxquad.cli.simulate import EXIT_DIVERGED  # noqa: F401
 from jaxquad.errors import UserError
 
 __all__ = ["main"]
 
 EXIT_USAGE = 2
-EXIT_DIVERGED = 3
 
 
 class _Parser(argparse.ArgumentParser):
@@ -33,63 +31,9 @@ def _build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
 
-    sim = sub.add_parser(
-        "simulate",
-        help="simulate one vehicle, open or closed loop, and write its trajectory",
-        description="Simulate one vehicle under a built-in scenario, a control file or a "
-        "controller (closed loop, see --controller) and write the trajectory CSV (t, x, y, "
-        "z, vx, vy, vz, qx, qy, qz, qw, p, q, r, w1..wR, roll, pitch, yaw) or an NPZ with the "
-        "same names.",
-    )
-    add_vehicle_options(sim)
-    source = sim.add_mutually_exclusive_group(required=True)
-    source.add_argument("--scenario", metavar="NAME", help="built-in rotor speed profile: seed004")
-    source.add_argument(
-        "--controls",
-        metavar="FILE",
-        type=Path,
-        help="CSV with columns t, w1..wR (rad/s), zero-order hold",
-    )
-    source.add_argument(
-        "--controller",
-        choices=CONTROLLERS,
-        help="closed loop with jaxquad.control: pd (altitude and attitude), cascaded "
-        "(position PID), se3 (geometric tracking), lqr (hover)",
-    )
-    _add_closed_loop_options(sim)
-    sim.add_argument(
-        "--duration",
-        metavar="S",
-        required=True,
-        type=number("positive"),
-        help="simulated time, s",
-    )
-    sim.add_argument(
-        "--dt", metavar="S", required=True, type=number("positive"), help="integrator step, s"
-    )
-    sim.add_argument(
-        "--integrator",
-        choices=["rk4", "euler"],
-        default="rk4",
-        help="fixed-step integrator (default rk4)",
-    )
-    sim.add_argument("--x64", action="store_true", help="compute in float64 (default float32)")
-    sim.add_argument(
-        "--init",
-        metavar="FILE",
-        type=Path,
-        help="JSON with pos, vel, quat (x, y, z, w), omega, rotor_speed",
-    )
-    sim.add_argument(
-        "--out", metavar="FILE", type=Path, required=True, help="output trajectory, .csv or .npz"
-    )
-    sim.add_argument(
-        "--plot",
-        metavar="FILE.png",
-        type=Path,
-        help="also plot the states against time and the 3D path",
-    )
-    sim.set_defaults(func=_cmd_simulate)
+    from jaxquad.cli.simulate import add_simulate_parser
+
+    add_simulate_parser(sub)
 
     pre = sub.add_parser(
         "presets",
@@ -98,7 +42,8 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     pre.set_defaults(func=_cmd_presets)
 
-    from jaxquad.cli.seed import add_ground_parser, add_size_parser
+    from jaxquad.cli.ground import add_ground_parser
+    from jaxquad.cli.size import add_size_parser
 
     add_ground_parser(sub)
     add_size_parser(sub)
@@ -107,11 +52,11 @@ def _build_parser() -> argparse.ArgumentParser:
 
     add_track_parser(sub)
 
-    from jaxquad.bench_cli import add_bench_parser
+    from jaxquad.cli.bench import add_bench_parser
 
     add_bench_parser(sub)
 
-    from jaxquad.sysid import add_identify_parser
+    from jaxquad.cli.identify import add_identify_parser
 
     add_identify_parser(sub)
 
@@ -119,194 +64,6 @@ def _build_parser() -> argparse.ArgumentParser:
 
     add_sweep_parser(sub)
     return parser
-
-
-def _cmd_simulate(args: argparse.Namespace) -> int:
-    if args.out.suffix.lower() not in (".csv", ".npz"):
-        raise UserError(f"--out {args.out}: output must end in .csv or .npz")
-    if args.plot is not None and args.plot.suffix.lower() != ".png":
-        raise UserError(f"--plot {args.plot}: plot file must end in .png")
-    steps = whole_steps(args.duration, args.dt)
-    if args.controller is None:
-        for name in _CLOSED_LOOP_OPTIONS:
-            if getattr(args, name) is not None:
-                raise UserError(f"--{name}: only with --controller")
-
-    import jax
-
-    if args.x64:
-        jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
-    import numpy as np
-
-    from jaxquad.control.scenarios import scenario
-    from jaxquad.integrate import is_finite, rollout
-    from jaxquad.io import (
-        controls_to_steps,
-        read_controls,
-        read_init,
-        trajectory_columns,
-        trajectory_table,
-        write_trajectory,
-    )
-    from jaxquad.multirotor.dynamics import hover_state
-
-    # float32 unless --x64, also where the calling process has enabled x64 itself.
-    params = load_vehicle(args, dtype=jnp.float64 if args.x64 else jnp.float32)
-    num_rotors = params.num_rotors
-    reference, start = None, {}
-    if args.controls is not None:
-        t_rows, w_rows = read_controls(args.controls, num_rotors)
-        commands = jnp.asarray(controls_to_steps(t_rows, w_rows, steps, args.dt))
-        first = commands[0]
-    elif args.scenario is not None:
-        commands = scenario(args.scenario, params)
-        first = commands.at(0.0)
-    else:
-        commands, reference, start = _closed_loop(args, params)
-        first = hover_state(params).rotor_speed
-    init = read_init(args.init, num_rotors) if args.init is not None else {}
-    init = {**start, **init}
-    dtype = params.mass.dtype
-    base = hover_state(params)
-    state0 = base.replace(
-        pos=jnp.asarray(init.get("pos", np.zeros(3)), dtype),
-        vel=jnp.asarray(init.get("vel", np.zeros(3)), dtype),
-        quat=jnp.asarray(init.get("quat", np.array([0.0, 0.0, 0.0, 1.0])), dtype),
-        omega=jnp.asarray(init.get("omega", np.zeros(3)), dtype),
-        rotor_speed=jnp.asarray(init["rotor_speed"], dtype)
-        if "rotor_speed" in init
-        else jnp.asarray(first, dtype),
-    )
-    states = rollout(params, state0, commands, args.dt, method=args.integrator, steps=steps)
-    t = np.arange(steps + 1) * args.dt
-    write_trajectory(args.out, t, states)
-    if args.plot is not None:
-        from jaxquad.plots import plot_trajectory
-
-        label = args.params.name if args.params is not None else (args.preset or "seed004")
-        try:
-            plot_trajectory(
-                trajectory_table(t, states),
-                trajectory_columns(num_rotors),
-                args.plot,
-                title=f"jaxquad simulate: {label}, {args.integrator}, dt {args.dt:g} s",
-            )
-        except OSError as exc:
-            raise UserError(f"--plot {args.plot}: cannot write ({exc.strerror or exc})") from None
-    finite = np.asarray(is_finite(states))
-    if not finite.all():
-        k = int(np.argmin(finite))
-        print(
-            f"jaxquad simulate: the state became non-finite at t = {t[k]:g} s "
-            f"(written to {args.out} as NaN)",
-            file=sys.stderr,
-        )
-        return EXIT_DIVERGED
-    if reference is not None:
-        ref = np.asarray(jax.jit(jax.vmap(lambda tt: reference(tt).pos))(jnp.asarray(t, dtype)))
-        error = np.linalg.norm(np.asarray(states.pos) - ref, axis=-1)
-        print(
-            f"jaxquad simulate: --controller {args.controller}: position error against the "
-            f"reference: max {error.max():.4g} m, final {error[-1]:.4g} m"
-        )
-    return 0
-
-
-# --------------------------------------------------------------------------- closed loop
-
-CONTROLLERS = ("pd", "cascaded", "se3", "lqr")
-_CLOSED_LOOP_OPTIONS = ("trajectory", "radius", "height", "center", "start", "end", "rate")
-
-
-def _add_closed_loop_options(sim: argparse.ArgumentParser) -> None:
-    """`simulate` options of the closed loop; the trajectory options are those of `track`."""
-    from jaxquad.cli.options import vector
-
-    group = sim.add_argument_group(
-        "closed loop (with --controller)",
-        "The reference runs over --duration, as in `jaxquad track`: circle (one lap of "
-        "--radius at --height around --center, from (cx + R, cy, H)), lemniscate, line "
-        "(--start to --end), waypoints FILE.csv (columns t, x, y, z), or hover (default: "
-        "rest at (cx, cy, --height), default the origin). The vehicle starts at rest at the "
-        "reference's start unless --init says otherwise. pd and lqr hold a hover only.",
-    )
-    group.add_argument(
-        "--trajectory",
-        metavar=("KIND", "FILE"),
-        nargs="+",
-        help="hover (default), circle, line, lemniscate, or waypoints FILE.csv",
-    )
-    group.add_argument(
-        "--radius",
-        metavar="M",
-        type=number("positive"),
-        help="circle radius; lemniscate half-width (m)",
-    )
-    group.add_argument("--height", metavar="M", type=number("any"), help="altitude z (m)")
-    group.add_argument(
-        "--center", metavar="X,Y", type=vector(2), help="horizontal centre (m, default 0,0)"
-    )
-    group.add_argument("--start", metavar="X,Y,Z", type=vector(3), help="line start (m)")
-    group.add_argument("--end", metavar="X,Y,Z", type=vector(3), help="line end (m)")
-    group.add_argument(
-        "--rate",
-        metavar="HZ",
-        type=number("positive"),
-        help="discrete controller rate, sample and hold (default: at every integrator "
-        "stage); 1/rate must be a whole number of --dt",
-    )
-
-
-def _closed_loop(args: argparse.Namespace, params):
-    """(policy, reference, start) of `simulate --controller`: start holds the default initial
-    pos and vel (the reference's at t = 0)."""
-    import jax.numpy as jnp
-    import numpy as np
-
-    from jaxquad import trajectory as traj
-    from jaxquad.control import make_controller, sample_and_hold
-
-    dtype = params.mass.dtype
-    kind = args.trajectory[0] if args.trajectory else "hover"
-    if kind == "hover":
-        if len(args.trajectory or ()) > 1:
-            raise UserError(f"--trajectory hover: takes no file (got {args.trajectory[1]!r})")
-        for key in ("radius", "start", "end"):
-            if getattr(args, key) is not None:
-                raise UserError(f"--{key}: not used by --trajectory hover")
-        cx, cy = args.center or (0.0, 0.0)
-        reference = traj.hover((cx, cy, args.height or 0.0), args.duration, dtype=dtype)
-    else:
-        from jaxquad.cli.track import build_trajectory, check_kind
-
-        kind = check_kind(args)
-        if args.controller in ("pd", "lqr"):
-            raise UserError(
-                f"--controller {args.controller}: holds a hover only (use --trajectory hover, "
-                f"or --controller cascaded or se3 to track a {kind})"
-            )
-        try:
-            reference, _ = build_trajectory(args, kind)
-        except UserError:
-            raise
-        except ValueError as exc:
-            raise UserError(f"--trajectory {kind}: {exc}") from None
-    try:
-        policy = make_controller(args.controller, params, reference)
-    except ValueError as exc:
-        raise UserError(f"--controller {args.controller}: {exc}") from None
-    if args.rate is not None:
-        ratio = 1.0 / (args.rate * args.dt)
-        if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-6 * ratio:
-            raise UserError(
-                f"--rate {args.rate:g}: the period 1/rate must be a whole number of "
-                f"--dt {args.dt:g} steps"
-            )
-        policy = sample_and_hold(policy, args.rate, dtype)
-    ref0 = reference(jnp.zeros((), dtype))
-    start = {"pos": np.asarray(ref0.pos), "vel": np.asarray(ref0.vel)}
-    return policy, reference, start
 
 
 def _cmd_presets(args: argparse.Namespace) -> int:

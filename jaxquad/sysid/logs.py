@@ -186,9 +186,6 @@ def write_log(path: str | Path, log: FlightLog) -> None:
         raise UserError(f"{path}: cannot write ({exc.strerror or exc})") from None
 
 
-# --------------------------------------------------------------------------- reading
-
-
 def _read_npz(path: Path, name: str) -> tuple[list[str], np.ndarray, list[str]]:
     """Columns of an NPZ log (one 1-D array per column name); 'where' labels rows."""
     try:

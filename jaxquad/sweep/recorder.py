@@ -1,0 +1,201 @@
+"""The flight of one vehicle: the controller built for the nominal vehicle, wrapped in a
+`Recorder` policy that keeps the metrics (settle time, altitude lost, peak tilt, time at a
+rotor-speed bound) in its memory as the rollout runs."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxquad.control import make_controller, sample_and_hold
+from jaxquad.integrate import batch_rollout, is_finite
+from jaxquad.multirotor.dynamics import hover_state
+from jaxquad.multirotor.params import (
+    Params,
+)
+from jaxquad.multirotor.policy import Policy
+from jaxquad.multirotor.rotors import saturate
+from jaxquad.sweep.study import Study, nominal_vehicle
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class RecorderMemory:
+    """Per-vehicle statistics of the flight so far (leaves ()): the inner policy's memory,
+    the lowest altitude (m), the lowest cos(tilt), the largest distance from the hover point
+    (m), the number of steps with a rotor command at a speed bound, and the time from which
+    the vehicle has stayed settled (s)."""
+
+    inner: Any
+    min_z: Array
+    min_cos: Array
+    max_error: Array
+    saturated: Array
+    unsettled: Array
+
+
+jax.tree_util.register_dataclass(
+    RecorderMemory,
+    data_fields=["inner", "min_z", "min_cos", "max_error", "saturated", "unsettled"],
+    meta_fields=[],
+)
+
+
+def _tilt_cos(quat: Array) -> Array:
+    """cos of the angle between z_B and z_W for a unit quaternion (..., 4), scalar last."""
+    return 1.0 - 2.0 * (quat[..., 0] ** 2 + quat[..., 1] ** 2)
+
+
+@dataclasses.dataclass(frozen=True)
+class Recorder(Policy):
+    """Flies `policy` and records the statistics of `RecorderMemory` once per step, from the
+    state at the step's start and the policy's command there.
+
+    Attributes:
+      policy: the controller.  reference: the trajectory flown (`jaxquad.trajectory`);
+        distances are measured from ``reference.position(t)``.
+      w_low, w_high: () a rotor command at or below w_low or at or above w_high is at a bound.
+      settle_position: () m.  settle_cos: () cos of the settle tilt.
+    """
+
+    policy: Any
+    reference: Any
+    w_low: Array
+    w_high: Array
+    settle_position: Array
+    settle_cos: Array
+
+    def init(self, state0: Any, t0: Array) -> RecorderMemory:
+        dtype = state0.pos.dtype
+        t0 = jnp.asarray(t0, dtype)
+        zero = jnp.zeros((), dtype)
+        return RecorderMemory(
+            inner=self.policy.init(state0, t0),
+            min_z=(state0.pos - self.reference.position(t0))[2].astype(dtype),
+            min_cos=zero + 1.0,
+            max_error=zero,
+            saturated=zero,
+            unsettled=t0,
+        )
+
+    def update(self, memory: RecorderMemory, t: Array, state: Any, dt: Array) -> RecorderMemory:
+        dtype = state.pos.dtype
+        inner = self.policy.update(memory.inner, t, state, dt)
+        command = self.policy(inner, t, state)
+        at_bound = jnp.any((command <= self.w_low) | (command >= self.w_high))
+        offset = state.pos - self.reference.position(t).astype(dtype)
+        error = jnp.sqrt(jnp.sum(offset**2))
+        cos = _tilt_cos(state.quat)
+        settled = (error <= self.settle_position) & (cos >= self.settle_cos)
+        return RecorderMemory(
+            inner=inner,
+            min_z=jnp.minimum(memory.min_z, offset[2]),
+            min_cos=jnp.minimum(memory.min_cos, cos),
+            max_error=jnp.maximum(memory.max_error, error),
+            saturated=memory.saturated + at_bound.astype(dtype),
+            unsettled=jnp.where(settled, memory.unsettled, t + dt),
+        )
+
+    def __call__(self, memory: RecorderMemory, t: Array, state: Any) -> Array:
+        return self.policy(memory.inner, t, state)
+
+
+jax.tree_util.register_dataclass(
+    Recorder,
+    data_fields=["policy", "reference", "w_low", "w_high", "settle_position", "settle_cos"],
+    meta_fields=[],
+)
+
+_VEHICLE_LEAVES = ("mass", "inertia", "k_thrust", "k_torque", "rotor_positions", "motor_tau")
+_STATE_LEAVES = ("vel", "quat", "omega")
+
+
+def reference_trajectory(study: Study, dtype: Any = None) -> Any:
+    """The trajectory the study's vehicles fly (see `Study.trajectory`), starting at the
+    origin."""
+    from jaxquad import trajectory as traj
+
+    r = study.radius
+    if study.trajectory == "circle":
+        return traj.circle(r, 0.0, study.duration, (-r, 0.0), dtype=dtype)
+    if study.trajectory == "lemniscate":
+        return traj.lemniscate(r, 0.0, study.duration, (-r, 0.0), dtype=dtype)
+    return traj.hover((0.0, 0.0, 0.0), study.duration, dtype=dtype)
+
+
+def _controller(study: Study, nominal: Params) -> Recorder:
+    reference = reference_trajectory(study, nominal.mass.dtype)
+    policy = make_controller(study.controller, nominal, reference)
+    if study.controller_rate:
+        policy = sample_and_hold(policy, study.controller_rate, nominal.mass.dtype)
+    dtype = nominal.mass.dtype
+    w_hover = float(np.max(np.asarray(hover_state(nominal).rotor_speed)))
+    tol = 1e-4 * w_hover
+    lo = float(nominal.rotor_speed_min) if nominal.terms.saturation else 0.0
+    hi = float(nominal.rotor_speed_max) if nominal.terms.saturation else math.inf
+    return Recorder(
+        policy=policy,
+        reference=reference,
+        w_low=jnp.asarray(lo + tol, dtype),
+        w_high=jnp.asarray(hi - tol, dtype),
+        settle_position=jnp.asarray(study.settle_position, dtype),
+        # Along a trajectory the reference itself banks: settled is within settle_position.
+        settle_cos=jnp.asarray(
+            math.cos(math.radians(study.settle_tilt)) if study.trajectory == "hover" else -1.0,
+            dtype,
+        ),
+    )
+
+
+def _flight(study: Study) -> Callable[[dict[str, Array]], dict[str, Array]]:
+    """The per-device function: a block of vehicles (leading axis) -> raw statistics."""
+    nominal = nominal_vehicle(study)
+    recorder = _controller(study, nominal)
+    every = study.trace_every
+    dtype = nominal.mass.dtype
+
+    def flight(inputs: dict[str, Array]) -> dict[str, Array]:
+        params = nominal.replace(**{k: inputs[k] for k in _VEHICLE_LEAVES})
+        state0 = hover_state(params)
+        state0 = state0.replace(
+            rotor_speed=saturate(params, state0.rotor_speed),  # a vehicle too weak to hover
+            **{k: inputs[k].astype(dtype) for k in _STATE_LEAVES},
+        )
+        states, memory = batch_rollout(
+            params,
+            state0,
+            recorder,
+            study.dt,
+            method=study.integrator,
+            save=every if every else "final",
+            steps=study.steps,
+            chunk=None,
+            return_memory=True,
+        )
+        final = jax.tree.map(lambda x: x[:, -1], states) if every else states
+        finite = is_finite(final)
+        end = recorder.reference.position(jnp.asarray(study.duration, dtype))
+        error = jnp.sqrt(jnp.sum((final.pos - end) ** 2, axis=-1))
+        cos = _tilt_cos(final.quat / jnp.linalg.norm(final.quat, axis=-1, keepdims=True))
+        settled = (error <= recorder.settle_position) & (cos >= recorder.settle_cos)
+        out = {
+            "finite": finite,
+            "final_error": error,
+            "min_z": jnp.minimum(memory.min_z, final.pos[:, 2] - end[2]),
+            "min_cos": jnp.minimum(memory.min_cos, cos),
+            "max_error": jnp.maximum(memory.max_error, error),
+            "saturated_steps": memory.saturated,
+            "unsettled": jnp.where(settled, memory.unsettled, jnp.asarray(study.duration, dtype)),
+        }
+        if every:
+            out["altitude"] = states.pos[:, :, 2]
+        return out
+
+    return flight

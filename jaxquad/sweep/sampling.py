@@ -1,0 +1,111 @@
+"""The vehicles of a study: parameters and start states drawn around the nominal vehicle from
+NumPy's PCG64, seeded per block of vehicles from (seed, block), so that vehicle i's draws
+depend only on the seed and i."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from jaxquad.sweep.study import _RNG_BLOCK, Study, _nominal_values
+
+Array = jax.Array
+
+
+_FACTORS = ("mass", "Ixx", "Iyy", "Izz", "k_thrust", "k_torque", "arm", "motor_tau")
+_FACTOR_SPREAD = (
+    "mass",
+    "inertia",
+    "inertia",
+    "inertia",
+    "k_thrust",
+    "k_torque",
+    "arm",
+    "motor_tau",
+)
+
+
+def _draws(study: Study, start: int, stop: int) -> dict[str, np.ndarray]:
+    """Standardised draws for vehicles [start, stop): z (k, 8) for the parameter factors,
+    u (k, 3) uniform in [0, 1) and g (k, 6) normal for the initial state. Vehicle i's draws
+    depend only on the seed, the distribution and i."""
+    parts: dict[str, list[np.ndarray]] = {"z": [], "u": [], "g": []}
+    for block in range(start // _RNG_BLOCK, (stop - 1) // _RNG_BLOCK + 1):
+        rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([study.seed, block])))
+        if study.distribution == "normal":
+            z = np.clip(rng.standard_normal((_RNG_BLOCK, len(_FACTORS))), -3.0, 3.0)
+        else:
+            z = rng.uniform(-1.0, 1.0, (_RNG_BLOCK, len(_FACTORS)))
+        u = rng.random((_RNG_BLOCK, 3))
+        g = rng.standard_normal((_RNG_BLOCK, 6))
+        lo = max(start - block * _RNG_BLOCK, 0)
+        hi = min(stop - block * _RNG_BLOCK, _RNG_BLOCK)
+        for key, value in (("z", z), ("u", u), ("g", g)):
+            parts[key].append(value[lo:hi])
+    return {key: np.concatenate(value) for key, value in parts.items()}
+
+
+def _quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of scalar-last quaternions (..., 4)."""
+    va, wa = a[..., :3], a[..., 3:]
+    vb, wb = b[..., :3], b[..., 3:]
+    v = wa * vb + wb * va + np.cross(va, vb)
+    w = wa * wb - np.sum(va * vb, axis=-1, keepdims=True)
+    return np.concatenate([v, w], axis=-1)
+
+
+def sample_vehicles(study: Study, start: int = 0, stop: int | None = None) -> dict[str, np.ndarray]:
+    """The drawn parameters and initial states of vehicles [start, stop), float64 arrays.
+
+    Keys: ``index`` (k,); the vehicle leaves ``mass`` (k,), ``inertia`` (k, 3, 3) kg m^2,
+    ``k_thrust``, ``k_torque``, ``rotor_positions`` (k, R, 3) m, ``motor_tau`` (k,) s; the
+    reported parameters ``Ixx``, ``Iyy``, ``Izz`` and ``arm`` (mean horizontal rotor
+    distance, m); the initial state ``vel`` (k, 3) m/s, ``quat`` (k, 4) (x, y, z, w),
+    ``omega`` (k, 3) rad/s (position: the hover point, the origin); and ``tilt0``, ``yaw0``,
+    ``heading_error0`` (|yaw0|, the controller holds heading 0) deg, ``rate0`` rad/s (norm),
+    ``speed0`` m/s (norm).
+    """
+    stop = study.n if stop is None else stop
+    if not 0 <= start < stop <= study.n:
+        raise ValueError(f"vehicles [{start}, {stop}) outside [0, {study.n})")
+    nominal = _nominal_values(study)
+    d = _draws(study, start, stop)
+    spread = np.array([study.spread[k] for k in _FACTOR_SPREAD])
+    f = dict(zip(_FACTORS, (1.0 + d["z"] * spread).T, strict=True))
+    root = np.sqrt(np.stack([f["Ixx"], f["Iyy"], f["Izz"]], axis=-1))
+    inertia = root[:, :, None] * np.asarray(nominal["inertia"])[None] * root[:, None, :]
+    positions = np.broadcast_to(
+        np.asarray(nominal["rotor_positions"]),
+        (stop - start,) + np.shape(nominal["rotor_positions"]),
+    ).copy()
+    positions[..., :2] *= f["arm"][:, None, None]
+    out = {
+        "index": np.arange(start, stop),
+        "mass": nominal["mass"] * f["mass"],
+        "inertia": inertia,
+        "k_thrust": nominal["k_thrust"] * f["k_thrust"],
+        "k_torque": nominal["k_torque"] * f["k_torque"],
+        "rotor_positions": positions,
+        "motor_tau": nominal["motor_tau"] * f["motor_tau"],
+        "Ixx": inertia[:, 0, 0],
+        "Iyy": inertia[:, 1, 1],
+        "Izz": inertia[:, 2, 2],
+        "arm": np.mean(np.hypot(positions[..., 0], positions[..., 1]), axis=-1),
+    }
+    tilt = np.radians(study.tilt) * d["u"][:, 0]
+    axis = 2.0 * np.pi * d["u"][:, 1]
+    yaw = np.radians(study.yaw) * (2.0 * d["u"][:, 2] - 1.0)
+    half = 0.5 * tilt
+    q_tilt = np.stack(
+        [np.cos(axis) * np.sin(half), np.sin(axis) * np.sin(half), 0 * half, np.cos(half)], -1
+    )
+    q_yaw = np.stack([0 * yaw, 0 * yaw, np.sin(0.5 * yaw), np.cos(0.5 * yaw)], -1)
+    out["quat"] = _quat_multiply(q_yaw, q_tilt)  # R = Rz(yaw) R_tilt: tilt stays `tilt`
+    out["omega"] = study.rate * d["g"][:, :3]
+    out["vel"] = study.velocity * d["g"][:, 3:]
+    out["tilt0"] = np.degrees(tilt)
+    out["yaw0"] = np.degrees(yaw)
+    out["heading_error0"] = np.abs(out["yaw0"])
+    out["rate0"] = np.linalg.norm(out["omega"], axis=-1)
+    out["speed0"] = np.linalg.norm(out["vel"], axis=-1)
+    return out

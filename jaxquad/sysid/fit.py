@@ -1,0 +1,374 @@
+"""`identify`: equation error, then output error with multiple shooting, then the uncertainty
+of the estimate."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxquad.errors import UserError
+from jaxquad.multirotor.params import Params
+from jaxquad.sysid.equation_error import _equation_error
+from jaxquad.sysid.logs import FlightLog
+from jaxquad.sysid.parameters import (
+    _FIX_PREFERENCE,
+    _LOG_SPACE,
+    _nominal_scale,
+    _switch_terms,
+    fit_names,
+    scalar_value,
+    with_scalars,
+)
+from jaxquad.sysid.prepare import _prepare, _quat_exp, _quat_mul
+from jaxquad.sysid.result import FitResult
+from jaxquad.sysid.shooting import _window_spans, make_windows
+from jaxquad.sysid.solver import _adam, _Coords, _covariance, _levenberg_marquardt, _Problem
+
+Array = jax.Array
+
+
+def _combination(a: str, b: str, ratio: float) -> tuple[str, float]:
+    """Name and exponent r of the combination a / b^r (r rounded as in the name)."""
+    if abs(ratio - 1.0) < 0.15:
+        return f"{a}/{b}", 1.0
+    if abs(ratio + 1.0) < 0.15:
+        return f"{a}*{b}", -1.0
+    r = float(f"{ratio:.2g}")
+    return f"{a}/{b}^{r:g}", r
+
+
+def identify(
+    params: Params,
+    logs: FlightLog | Sequence[FlightLog],
+    fit: str | Sequence[str] = ("k_thrust", "k_torque", "inertia"),
+    *,
+    window: float = 0.4,
+    rotor_timing: str = "auto",
+    adam_steps: int = 10,
+    max_iterations: int = 30,
+    max_rows: int | None = 12000,
+    identifiable_rtol: float = 0.1,
+    hold_rtol: float = 0.5,
+    progress: Callable[[str, int, int, float], None] | None = None,
+) -> FitResult:
+    """Fit vehicle parameters to flight logs (equation error, then multiple-shooting output
+    error, then uncertainty); see the module docstring.
+
+    Args:
+      params: the prior vehicle: known parameters (mass, geometry, ...) and the starting
+        point of the fitted ones. Computed in its dtype (float64 recommended).
+      logs: one or several `FlightLog` of the same vehicle, fitted jointly.
+      fit: --fit names: k_thrust, k_torque, inertia (diagonal), inertia_full, Ixx, Iyy, Izz,
+        drag, rotor_drag, motor_tau, mass.
+      window: multiple-shooting window length, s.
+      rotor_timing: "zoh" (row i holds on [t_i, t_(i+1)), the log format's rule), "state"
+        (row i is what acted over [t_(i-1), t_i), as in a simulated trajectory) or "auto"
+        (whichever explains the data clearly better; "zoh" when in doubt).
+      adam_steps: Adam steps on the parameters from the measured start states before
+        Gauss-Newton (0 to skip).
+      max_iterations: Levenberg-Marquardt iterations at most.
+      max_rows: log rows used by the output-error fit at most (None: all), in windows spread
+        evenly over the logs; the cost of each iteration grows with it.
+      identifiable_rtol: a parameter whose relative standard error exceeds this is reported as
+        poorly determined, with the combinations of parameters the data do fix.
+      hold_rtol: one whose relative standard error exceeds this (the data cannot separate it
+        from the others) is held at its prior value; the combination is what to use.
+      progress: called as ``progress(stage, i, n, loss)`` while it runs.
+
+    Returns:
+      A `FitResult`.
+    """
+    start_time = time.perf_counter()
+    report = progress or (lambda *a: None)
+    logs = [logs] if isinstance(logs, FlightLog) else list(logs)
+    names = fit_names(fit)
+    if rotor_timing not in ("zoh", "state", "auto"):
+        raise UserError(f"--rotor-timing {rotor_timing}: choose zoh, state or auto")
+    for log in logs:
+        if log.num_rotors != params.num_rotors:
+            raise UserError(
+                f"{log.source}: {log.num_rotors} rotor columns but the vehicle has "
+                f"{params.num_rotors} rotors"
+            )
+        if not log.has_pose and any(n.startswith(("drag_", "rotor_drag_")) for n in names):
+            raise UserError(
+                f"{log.source}: --fit drag/rotor_drag needs positions and attitude in the log "
+                "(an IMU alone does not show the air velocity)"
+            )
+    dtype = params.mass.dtype
+    notes: list[str] = []
+    if dtype != jnp.float64:
+        notes.append("computed in float32: enable float64 (jax_enable_x64) for full precision")
+
+    # 1. Equation error (and the rotor timing, when asked to choose).
+    report("equation error", 0, 1, float("nan"))
+    timing = "zoh" if rotor_timing == "auto" else rotor_timing
+    preps = [_prepare(log, timing) for log in logs]
+    ee_values, chi2, ee_notes = _equation_error(params, preps, names, 0.3)
+    if rotor_timing == "auto":
+        preps_s = [_prepare(log, "state") for log in logs]
+        ee_s, chi2_s, notes_s = _equation_error(params, preps_s, names, 0.3)
+        if chi2_s < 0.8 * chi2:
+            timing, preps, ee_values, ee_notes = "state", preps_s, ee_s, notes_s
+            notes.append(
+                "rotor speeds read as the speed over the interval ending at each row (as in a "
+                "simulated trajectory), which explains the data better than the zero-order "
+                "hold from each row"
+            )
+    notes += ee_notes
+    report("equation error", 1, 1, chi2)
+
+    for v_name, v0 in ee_values.items():
+        if v_name in ("k_thrust",) and not (0.05 < v0 / scalar_value(params, v_name) < 20):
+            notes.append(
+                f"k_thrust from the log is {v0 / scalar_value(params, v_name):.3g} x the prior: "
+                "are the rotor speeds in rpm (--rotor-units rpm)?"
+            )
+
+    # 2. Output error with multiple shooting.
+    base = _switch_terms(params, names)
+    start = {n: ee_values[n] for n in names}
+    if "motor_tau" in names and start["motor_tau"] <= 0:
+        start["motor_tau"] = 0.02
+    ref = np.array([start[n] if n in _LOG_SPACE else scalar_value(params, n) for n in names])
+    scale = np.array([_nominal_scale(params, n) for n in names])
+    coords = _Coords(names, ref, scale, np.array([n in _LOG_SPACE for n in names]))
+    prior_values = np.array([scalar_value(params, n) for n in names])
+    if "motor_tau" in names and prior_values[names.index("motor_tau")] <= 0:
+        prior_values[names.index("motor_tau")] = 0.02
+    u_prior = coords.to_u(prior_values)
+    prior_sigma = np.where(coords.log, 2.0, 10.0)
+    windows, spans = make_windows(preps, window, dtype, max_rows)
+    num_all = len(_window_spans(preps, window))
+    if len(spans) < num_all:
+        notes.append(
+            f"the output-error fit used {len(spans)} of the {num_all} windows of {window:g} s, "
+            f"spread evenly over the logs (max_rows {max_rows})"
+        )
+    dt_max = float(jnp.max(windows.dt))
+    substeps = max(1, int(math.ceil(dt_max / 0.005 - 1e-9)))
+    problem = _Problem(
+        base,
+        coords,
+        windows,
+        substeps,
+        (u_prior, 1.0 / prior_sigma**2),
+        rotor_states=base.terms.motor_lag,
+    )
+    u = coords.to_u(np.array([start[n] for n in names]))
+    z = np.zeros((problem.num_w, problem.nz))
+    history: list[tuple[str, float]] = []
+    u, lin, adam_iterations = _adam(problem, u, z, adam_steps, report, history)
+    free = np.ones(len(names), bool)
+    u, z, lin, lm_iterations = _levenberg_marquardt(
+        problem, u, z, lin, free, max_iterations, report, history
+    )
+    iterations = adam_iterations + lm_iterations
+
+    # 3. Uncertainty and identifiability.
+    n_free_states = problem.nz * problem.num_w
+    dof = max(problem.n_residuals - len(names) - n_free_states, 1)
+
+    def covariance(lin, free):
+        """Covariance of u (zero rows and columns for held parameters) and the data loss.
+
+        The sandwich estimate H^-1 (sum_w g_w g_w^T) H^-1 over window scores g_w: residuals
+        correlated within a window (rotor speed noise acts as process noise) and noise
+        levels estimated from the log do not make it overconfident. With few windows, the
+        Gauss-Newton estimate s^2 H^-1 instead.
+        """
+        sub = np.ix_(free, free)
+        hess, scores = problem.hessian(lin, z)
+        cov = np.zeros((len(names), len(names)))
+        k = int(free.sum())
+        if problem.num_w >= 2 * k + 2:
+            g = scores[:, free]
+            meat = g.T @ g * problem.num_w / (problem.num_w - k)
+            cov[sub] = _covariance(hess[sub], 1.0, meat)
+        else:
+            cov[sub] = _covariance(hess[sub], 2.0 * lin.data / dof)
+        return cov, lin.data
+
+    def relative(cov, u):
+        """The covariance in relative changes of every parameter (log space for positive
+        ones; linear ones relative to their size or typical scale)."""
+        values = coords.values_np(np.asarray(u))
+        t = np.where(coords.log, 1.0, scale / np.maximum(np.abs(values), scale))
+        return cov * np.outer(t, t)
+
+    def relative_se(cov, u):
+        return np.sqrt(np.clip(np.diag(relative(cov, u)), 0, None))
+
+    cov, data_loss = covariance(lin, free)
+    cov_unconstrained = cov
+    held: list[str] = []
+    identifiable: dict[str, float] = {}
+    identifiable_se: dict[str, float | None] = {}
+    order = [names.index(n) for n in _FIX_PREFERENCE if n in names]
+    settled = ~free.copy()  # parameters already reported on
+    combinations: dict[str, tuple[int, int, float]] = {}  # name: (i, j, r) for p_i / p_j^r
+    for _ in range(len(names)):
+        rse = relative_se(cov, u)
+        rse[settled | ~free] = 0.0
+        worst = int(np.argmax(rse))
+        if rse[worst] <= identifiable_rtol:
+            break
+        # The least determined direction among the parameters not yet reported on, and the
+        # parameters that move along it.
+        open_ = free & ~settled
+        cov_rel = relative(cov, u)
+        _, evecs = np.linalg.eigh(cov_rel[np.ix_(open_, open_)])
+        direction = np.zeros(len(names))
+        direction[open_] = evecs[:, -1]
+        members = [i for i in range(len(names)) if open_[i] and abs(direction[i]) > 0.25]
+        if worst not in members:
+            members.append(worst)
+        chosen = next((i for i in order if i in members), worst)
+        # Combinations are reported for positive (log-space) parameters, where the data fix
+        # the combination clearly better than the parameters themselves.
+        others = []
+        for i in members:
+            if i == chosen or not (coords.log[i] and coords.log[chosen]):
+                continue
+            c = np.zeros(len(names))
+            c[i], c[chosen] = 1.0, -direction[i] / direction[chosen]
+            combo_se = math.sqrt(max(float(c @ cov @ c), 0.0))
+            if combo_se < min(0.5 * rse[i], 0.5 * rse[worst], identifiable_rtol):
+                others.append(i)
+        combos_of = {
+            i: _combination(names[i], names[chosen], direction[i] / direction[chosen])
+            for i in others
+        }
+        labels = {i: combos_of[i][0] for i in others}
+        ratios = {i: combos_of[i][1] for i in others}
+        rse_chosen = relative_se(cov, u)[chosen]
+        hold = rse_chosen > hold_rtol
+        group = ", ".join(names[i] for i in [chosen, *others])
+        combos = ", ".join(labels.values())
+        if hold:
+            held.append(names[chosen])
+            free[chosen] = False
+            u = u.copy()
+            u[chosen] = u_prior[chosen]
+            lin = problem.linearize(u, z)
+            u, z, lin, extra = _levenberg_marquardt(
+                problem, u, z, lin, free, max_iterations, report, history
+            )
+            iterations += extra
+            cov, data_loss = covariance(lin, free)
+            what = (
+                f"{group} are not separately identifiable from these logs"
+                if others
+                else f"{names[chosen]} is not identifiable from these logs"
+            )
+            notes.append(
+                f"{what} (relative standard error of {names[chosen]} {rse_chosen:.2g}): "
+                f"{names[chosen]} is held at its prior {prior_values[chosen]:.6g}"
+                + (f"; the data fix {combos}" if others else "")
+            )
+        else:
+            what = (
+                f"{group} are only weakly separated by these logs"
+                if others
+                else f"{names[chosen]} is poorly determined by these logs"
+            )
+            notes.append(
+                f"{what} (relative standard error of {names[worst]} {rse[worst]:.2g})"
+                + (f"; the data fix {combos} much better" if others else "")
+            )
+        for i in others:
+            combinations[labels[i]] = (i, chosen, ratios[i])
+        # The rest of the direction's members are looked at again, on their own.
+        for i in [chosen, *others]:
+            settled[i] = True
+
+    values_u = np.asarray(u)
+    values = coords.values_np(values_u)
+    se_u = np.sqrt(np.clip(np.diag(cov), 0, None))
+    se = np.where(coords.log, values * se_u, scale * se_u)
+    stderr: dict[str, float | None] = {}
+    for i, n in enumerate(names):
+        if free[i]:
+            stderr[n] = float(se[i])
+        else:
+            # The data alone: the standard error before the parameter was held.
+            s_u = math.sqrt(max(cov_unconstrained[i, i], 0.0))
+            s = values[i] * s_u if coords.log[i] else scale[i] * s_u
+            stderr[n] = float(s) if np.isfinite(s) and s_u < 1e3 else None
+    fi = [i for i in range(len(names)) if free[i]]
+    d = np.sqrt(np.clip(np.diag(cov)[fi], 1e-300, None))
+    with np.errstate(over="ignore", invalid="ignore"):
+        corr = np.nan_to_num(cov[np.ix_(fi, fi)] / np.outer(d, d))
+    correlation = {
+        names[i]: {names[j]: float(np.clip(corr[a, b], -1, 1)) for b, j in enumerate(fi)}
+        for a, i in enumerate(fi)
+    }
+    # The yaw authority k_torque/Izz is always worth reporting; all from the final fit.
+    if "k_torque" in names and "Izz" in names:
+        combinations.setdefault("k_torque/Izz", (names.index("k_torque"), names.index("Izz"), 1.0))
+    for label, (i, j, r) in combinations.items():
+        c = np.zeros(len(names))
+        c[i], c[j] = 1.0, -r
+        identifiable[label] = float(values[i] / values[j] ** r)
+        se_log = math.sqrt(max(float(c @ cov @ c), 0.0))
+        # Both held at their priors: the data said nothing about this one either.
+        known = free[i] or free[j]
+        identifiable_se[label] = float(se_log * identifiable[label]) if known else None
+    fitted_params = with_scalars(
+        base, {n: jnp.asarray(values[i], dtype) for i, n in enumerate(names)}
+    )
+    num_rows = problem.n_residuals
+    result = FitResult(
+        params=fitted_params,
+        fitted=names,
+        held=tuple(held),
+        values={n: float(values[i]) for i, n in enumerate(names)},
+        stderr=stderr,
+        correlation=correlation,
+        identifiable=identifiable,
+        identifiable_stderr=identifiable_se,
+        notes=notes,
+        loss=float(2.0 * data_loss / max(num_rows, 1)),
+        iterations=iterations,
+        seconds=0.0,
+        history=history,
+        equation_error={n: float(v) for n, v in ee_values.items()},
+        noise=[dict(p.sigma, rotor_speed=p.sigma_w) for p in preps],
+        rotor_timing=timing,
+        sources=[log.source for log in logs],
+    )
+    result.predictions = _predictions(problem, lin, spans, preps)
+    result.seconds = time.perf_counter() - start_time
+    return result
+
+
+def _predictions(problem, lin, spans, preps) -> list[dict[str, np.ndarray]]:
+    """Per log, the windows' simulated measurements on the log's rows (NaN where the channel
+    is not measured or no window covers the row): measurement plus residual."""
+    win = problem.windows
+    weight = np.asarray(win.weight, np.float64)
+    safe = np.where(weight > 0, weight, 1.0)
+    delta = np.where(weight > 0, lin.res / safe, np.nan)
+    meas = {k: np.asarray(getattr(win, k), np.float64) for k in ("pos", "vel", "omega", "accel")}
+    pred_q = _quat_mul(np.asarray(win.quat, np.float64), _quat_exp(delta[..., 3:6]))
+    channels = {
+        "pos": meas["pos"] + delta[..., 0:3],
+        "quat": pred_q,
+        "vel": meas["vel"] + delta[..., 6:9],
+        "omega": meas["omega"] + delta[..., 9:12],
+        "accel": meas["accel"] + delta[..., 12:15],
+    }
+    out = []
+    for prep in preps:
+        n = prep.t.shape[0]
+        out.append({k: np.full((n, v.shape[-1]), np.nan) for k, v in channels.items()})
+    for i, (li, s, k) in enumerate(spans):
+        rows = slice(s, s + k - 1)  # the last row starts the next window
+        for key, value in channels.items():
+            out[li][key][rows] = value[i, : k - 1]
+    return out
