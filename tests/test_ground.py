@@ -1,5 +1,5 @@
-"""The single-track car: the lecture's cases against an independent derivation, closed forms,
-the energy equation, kinematics, gradients, batching, and the `jaxquad ground` command."""
+"""The single-track car: the example cases of the course notes against an independent
+derivation, closed forms, the energy equation, kinematics, gradients, batching, and the `jaxquad ground` command."""
 
 from __future__ import annotations
 
@@ -17,15 +17,15 @@ import jaxquad
 from jaxquad.cli import main
 from jaxquad.errors import UserError
 from jaxquad.extras.ground import (
-    LECTURE_CAR,
-    LECTURE_CASES,
-    LECTURE_TURN_RADIUS,
+    EXAMPLE_CAR,
+    EXAMPLE_CASES,
+    EXAMPLE_TURN_RADIUS,
     CarCommand,
     car_derivative,
     car_forces,
     car_state,
+    example_car,
     kinetic_energy,
-    lecture_car,
     make_car,
     ramp_schedule,
     simulate_car,
@@ -36,7 +36,7 @@ from jaxquad.extras.ground import (
 
 KMH = 1 / 3.6
 M, IZ, L, A, RW = 1300.0, 2500.0, 2.5, 1.3, 0.3367
-TAN = 0.125  # the lecture's curve: tan(delta) = L / 20 m
+TAN = 0.125  # the example's curve: tan(delta) = L / 20 m
 COLUMNS = "t,x,y,yaw,v,yaw_rate,steer,F_traction,F_front,F_rear,motor_torque".split(",")
 
 
@@ -106,28 +106,28 @@ def reference_forces(
     return ft, ff, fr, ft * rw + jw * vdot / rw
 
 
-def lecture_delta() -> float:
-    return math.atan(L / LECTURE_TURN_RADIUS)
+def example_delta() -> float:
+    return math.atan(L / EXAMPLE_TURN_RADIUS)
 
 
-# --------------------------------------------------------------------------- the lecture
+# --------------------------------------------------------------------------- the example car
 
 
-def test_lecture_preset_and_curve():
-    car = lecture_car(jnp.float64)
+def test_example_preset_and_curve():
+    car = example_car(jnp.float64)
     assert float(car.mass) == M and float(car.yaw_inertia) == IZ
     assert float(car.wheelbase) == L and float(car.cg_to_rear) == A
     assert float(car.wheel_radius) == RW and float(car.wheel_inertia) == 0.0
-    delta = steer_for_radius(car.wheelbase, LECTURE_TURN_RADIUS)
+    delta = steer_for_radius(car.wheelbase, EXAMPLE_TURN_RADIUS)
     assert float(jnp.tan(delta)) == pytest.approx(TAN, rel=1e-15)
     assert float(turn_radius(car.wheelbase, delta)) == pytest.approx(20.0, rel=1e-14)
 
 
-@pytest.mark.parametrize("name", list(LECTURE_CASES))
-def test_lecture_cases_match_independent_derivation(name):
-    kmh, accel, until = LECTURE_CASES[name]
-    car = lecture_car(jnp.float64)
-    delta = lecture_delta()
+@pytest.mark.parametrize("name", list(EXAMPLE_CASES))
+def test_example_cases_match_independent_derivation(name):
+    kmh, accel, until = EXAMPLE_CASES[name]
+    car = example_car(jnp.float64)
+    delta = example_delta()
     speeds = [kmh * KMH] if until is None else np.linspace(kmh, until, 9)[:-1] * KMH
     for v in speeds:
         f = car_forces(car, car_state(speed=v, steer=delta), cmd(accel))
@@ -138,10 +138,10 @@ def test_lecture_cases_match_independent_derivation(name):
             assert float(g) == pytest.approx(e, rel=1e-9, abs=1e-9 * scale)
 
 
-def test_lecture_cases_hand_numbers():
-    """The lecture's cases from the closed forms of the module docstring, by hand."""
-    car = lecture_car(jnp.float64)
-    delta = lecture_delta()
+def test_example_cases_hand_numbers():
+    """The example cases from the closed forms of the module docstring, by hand."""
+    car = example_car(jnp.float64)
+    delta = example_delta()
     cos = math.cos(delta)
     for kmh in (80.0, 120.0):
         v = kmh * KMH
@@ -163,7 +163,7 @@ def test_lecture_cases_hand_numbers():
 
 
 def test_constant_speed_traction_is_zero_on_any_curve():
-    car = lecture_car(jnp.float64)
+    car = example_car(jnp.float64)
     for v, delta in [(3.0, 0.05), (30.0, 0.3), (10.0, -0.7), (0.5, 1.2)]:
         f = car_forces(car, car_state(speed=v, steer=delta), cmd())
         assert abs(float(f.traction)) <= 1e-12 * abs(float(f.front))
@@ -171,7 +171,7 @@ def test_constant_speed_traction_is_zero_on_any_curve():
 
 
 def test_steering_while_driving_matches_reference_and_wheel_inertia():
-    car = make_car(**dict(LECTURE_CAR, wheel_inertia=1.7), dtype=jnp.float64)
+    car = make_car(**dict(EXAMPLE_CAR, wheel_inertia=1.7), dtype=jnp.float64)
     state = car_state(speed=12.0, steer=0.2)
     f = car_forces(car, state, cmd(accel=-2.5, steer_rate=0.4))
     ref = reference_forces(12.0, -2.5, lambda t: 0.2 + 0.4 * t, jw=1.7)
@@ -187,7 +187,7 @@ def test_steering_while_driving_matches_reference_and_wheel_inertia():
 
 def test_energy_equation_pointwise():
     """dE/dt along the motion equals the power at the wheels, for any state and command."""
-    car = make_car(**dict(LECTURE_CAR, wheel_inertia=2.0), dtype=jnp.float64)
+    car = make_car(**dict(EXAMPLE_CAR, wheel_inertia=2.0), dtype=jnp.float64)
     body = car.replace(wheel_inertia=0.0)
     rng = np.random.default_rng(0)
     for _ in range(20):
@@ -209,7 +209,7 @@ def test_energy_equation_pointwise():
 
 def test_energy_equation_along_a_run():
     """E(T) - E(0) = integral of the wheel power over a run that accelerates and steers."""
-    car = make_car(**dict(LECTURE_CAR, wheel_inertia=1.2), dtype=jnp.float64)
+    car = make_car(**dict(EXAMPLE_CAR, wheel_inertia=1.2), dtype=jnp.float64)
     steps, dt = 4000, 1e-3
     t = np.arange(steps) * dt
     commands = CarCommand(
@@ -233,14 +233,14 @@ def test_energy_equation_along_a_run():
 
 
 def test_constant_curve_keeps_the_rear_axle_on_its_circle():
-    car = lecture_car(jnp.float64)
-    v, delta = 80 * KMH, lecture_delta()
-    lap = 2 * math.pi * LECTURE_TURN_RADIUS / v
+    car = example_car(jnp.float64)
+    v, delta = 80 * KMH, example_delta()
+    lap = 2 * math.pi * EXAMPLE_TURN_RADIUS / v
     steps = 2000
     commands = CarCommand(accel=jnp.zeros(steps), steer_rate=jnp.zeros(steps))
     run = simulate_car(car, car_state(speed=v, steer=delta), commands, lap / steps)
-    radius = np.hypot(np.asarray(run.state.x), np.asarray(run.state.y) - LECTURE_TURN_RADIUS)
-    np.testing.assert_allclose(radius, LECTURE_TURN_RADIUS, rtol=1e-9)
+    radius = np.hypot(np.asarray(run.state.x), np.asarray(run.state.y) - EXAMPLE_TURN_RADIUS)
+    np.testing.assert_allclose(radius, EXAMPLE_TURN_RADIUS, rtol=1e-9)
     assert float(run.t[-1]) == pytest.approx(lap, rel=1e-13)
     assert float(run.state.yaw[-1]) == pytest.approx(2 * math.pi, rel=1e-12)
     assert abs(float(run.state.x[-1])) < 1e-8 and abs(float(run.state.y[-1])) < 1e-8
@@ -249,7 +249,7 @@ def test_constant_curve_keeps_the_rear_axle_on_its_circle():
 
 def test_rk4_error_falls_as_dt4():
     """Position after a steering manoeuvre against a fine reference: slope 4 in log-log."""
-    car = lecture_car(jnp.float64)
+    car = example_car(jnp.float64)
     state0 = car_state(speed=15.0, steer=0.0)
     duration, slots = 2.0, 4096
     commands = CarCommand(accel=jnp.full(slots, 1.0), steer_rate=jnp.full(slots, 0.3))
@@ -276,9 +276,9 @@ def test_speed_is_integrated_exactly_through_the_ramp():
     assert np.min(np.abs(grid - switch)) < 1e-12  # the switch is a sample
     assert np.all(accels[grid[1:] <= switch + 1e-12] == 9.82)
     assert np.all(accels[grid[1:] > switch + 1e-12] == 0.0)
-    car = lecture_car(jnp.float64)
+    car = example_car(jnp.float64)
     commands = CarCommand(jnp.asarray(accels), jnp.zeros(len(dts)))
-    run = simulate_car(car, car_state(speed=speed, steer=lecture_delta()), commands, dts)
+    run = simulate_car(car, car_state(speed=speed, steer=example_delta()), commands, dts)
     expected = np.minimum(speed + 9.82 * grid, until)
     np.testing.assert_allclose(run.state.speed, expected, rtol=1e-13)
 
@@ -296,8 +296,8 @@ def test_ramp_schedule_edges():
 
 
 def test_gradients_match_finite_differences():
-    car = lecture_car(jnp.float64)
-    delta = lecture_delta()
+    car = example_car(jnp.float64)
+    delta = example_delta()
 
     def traction_and_front(p):
         car_p = car.replace(
@@ -319,7 +319,7 @@ def test_gradients_match_finite_differences():
 
 
 def test_gradient_through_a_rollout():
-    car = lecture_car(jnp.float64)
+    car = example_car(jnp.float64)
     steps = 200
     commands = CarCommand(accel=jnp.full(steps, 2.0), steer_rate=jnp.full(steps, 0.05))
 
@@ -341,7 +341,7 @@ def test_gradient_through_a_rollout():
 
 
 def test_vmap_over_cars_and_states():
-    base = lecture_car(jnp.float64)
+    base = example_car(jnp.float64)
     masses = jnp.array([900.0, 1300.0, 2000.0])
     cars = jax.tree.map(lambda x: jnp.broadcast_to(x, (3,)), base).replace(mass=masses)
     speeds = jnp.array([10.0, 20.0, 30.0])
@@ -364,7 +364,7 @@ def test_vmap_over_cars_and_states():
 
 
 def test_simulate_car_compiles_once():
-    car = lecture_car(jnp.float64)
+    car = example_car(jnp.float64)
     steps = 30
     commands = CarCommand(jnp.zeros(steps), jnp.zeros(steps))
     simulate_car(car, car_state(speed=10.0, steer=0.1), commands, 0.01)
@@ -377,29 +377,31 @@ def test_simulate_car_compiles_once():
 
 
 def test_float32():
-    car = lecture_car(jnp.float32)
-    state = car_state(speed=80 * KMH, steer=lecture_delta(), dtype=jnp.float32)
+    car = example_car(jnp.float32)
+    state = car_state(speed=80 * KMH, steer=example_delta(), dtype=jnp.float32)
     f = car_forces(car, state, CarCommand(jnp.float32(9.82), jnp.float32(0.0)))
     assert f.front.dtype == jnp.float32
-    ref = reference_forces(80 * KMH, 9.82, lambda t: lecture_delta())
+    ref = reference_forces(80 * KMH, 9.82, lambda t: example_delta())
     for g, e in zip((f.traction, f.front, f.rear, f.motor_torque), ref, strict=True):
         assert float(g) == pytest.approx(e, rel=1e-5)
 
 
 def test_public_names():
-    assert jaxquad.lecture_car is lecture_car and jaxquad.simulate_car is simulate_car
-    assert jaxquad.CarParams is type(lecture_car())
+    assert jaxquad.example_car is example_car and jaxquad.simulate_car is simulate_car
+    assert jaxquad.CarParams is type(example_car())
+    # The former names keep working, on the command line too.
+    assert jaxquad.lecture_car is example_car and jaxquad.ground.LECTURE_CAR is EXAMPLE_CAR
 
 
 def test_make_car_refuses_bad_values():
     with pytest.raises(UserError, match="parameter 'cg_to_rear'"):
-        make_car(**dict(LECTURE_CAR, cg_to_rear=2.5))
+        make_car(**dict(EXAMPLE_CAR, cg_to_rear=2.5))
     with pytest.raises(UserError, match="parameter 'mass'"):
-        make_car(**dict(LECTURE_CAR, mass=0.0))
+        make_car(**dict(EXAMPLE_CAR, mass=0.0))
     with pytest.raises(UserError, match="parameter 'wheel_inertia'"):
-        make_car(**dict(LECTURE_CAR, wheel_inertia=-1.0))
+        make_car(**dict(EXAMPLE_CAR, wheel_inertia=-1.0))
     with pytest.raises(UserError, match="parameter 'yaw_inertia'"):
-        make_car(**dict(LECTURE_CAR, yaw_inertia=float("nan")))
+        make_car(**dict(EXAMPLE_CAR, yaw_inertia=float("nan")))
 
 
 # --------------------------------------------------------------------------- command line
@@ -424,9 +426,9 @@ CAR_OPTIONS = [
 ]  # fmt: skip
 
 
-@pytest.mark.parametrize("name", list(LECTURE_CASES))
-def test_cli_lecture_cases(tmp_path, name):
-    kmh, accel, until = LECTURE_CASES[name]
+@pytest.mark.parametrize("name", list(EXAMPLE_CASES))
+def test_cli_example_cases(tmp_path, name):
+    kmh, accel, until = EXAMPLE_CASES[name]
     out = tmp_path / "car.csv"
     argv = ["ground", *CAR_OPTIONS, "--turn-radius", 20, "--speed-kmh", kmh, "--out", out]
     if accel:
@@ -435,7 +437,7 @@ def test_cli_lecture_cases(tmp_path, name):
     assert (rc, err) == (0, ""), err
     assert "F_front" in stdout
     col = read_csv(out)
-    delta = lecture_delta()
+    delta = example_delta()
     np.testing.assert_allclose(col["steer"], delta, rtol=1e-15)
     np.testing.assert_allclose(col["yaw_rate"], col["v"] * TAN / L, rtol=1e-14)
     final = (until if until else kmh) * KMH
@@ -453,7 +455,7 @@ def test_cli_lecture_cases(tmp_path, name):
 def test_cli_preset_override_and_plot(tmp_path):
     out, png = tmp_path / "car.csv", tmp_path / "car.png"
     rc, _, err = run_cli(
-        ["ground", "--preset", "lecture", "--wheel-inertia", 1.5, "--steer-deg", 5.0,
+        ["ground", "--preset", "example", "--wheel-inertia", 1.5, "--steer-deg", 5.0,
          "--speed-kmh", 50, "--accel", 2.0, "--duration", 1.0, "--dt", 0.05,
          "--out", out, "--plot", png]
     )  # fmt: skip
@@ -496,7 +498,7 @@ def test_cli_preset_override_and_plot(tmp_path):
     ],
 )
 def test_cli_refuses_bad_options(tmp_path, extra, option):
-    base = {"--preset": "lecture", "--turn-radius": 20, "--speed-kmh": 80}
+    base = {"--preset": "example", "--turn-radius": 20, "--speed-kmh": 80}
     argv = ["ground"]
     for key, value in base.items():
         if key not in extra:
@@ -513,8 +515,8 @@ def test_cli_refuses_bad_options(tmp_path, extra, option):
     "argv, option",
     [
         (["--turn-radius", 20, "--speed-kmh", 80], "--mass"),
-        (["--preset", "lecture", "--speed-kmh", 80], "--turn-radius"),
-        (["--preset", "lecture", "--turn-radius", 20], "--speed-kmh"),
+        (["--preset", "example", "--speed-kmh", 80], "--turn-radius"),
+        (["--preset", "example", "--turn-radius", 20], "--speed-kmh"),
     ],
 )
 def test_cli_requires_options(tmp_path, argv, option):
@@ -524,7 +526,7 @@ def test_cli_requires_options(tmp_path, argv, option):
 
 def test_cli_refuses_bad_out(tmp_path):
     rc, _, err = run_cli(
-        ["ground", "--preset", "lecture", "--turn-radius", 20, "--speed-kmh", 80,
+        ["ground", "--preset", "example", "--turn-radius", 20, "--speed-kmh", 80,
          "--out", tmp_path / "car.npz"]
     )  # fmt: skip
     assert rc == 2 and "--out" in err

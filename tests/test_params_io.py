@@ -1,6 +1,6 @@
 """Parameter files, presets, and the controls / initial-state readers of jaxquad.
 
-Every bad input named in INTERFACE.md must be refused with a `UserError` whose one-line
+Every bad input of the documented file formats must be refused with a `UserError` whose one-line
 message names the file and the key (parameter files, init files) or the line (CSV files).
 """
 

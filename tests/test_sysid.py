@@ -191,7 +191,7 @@ def test_yaw_only_flight_reports_the_ratio(flight):
 
 
 def _plus_quad_rhs(t, x, w2, m, g, k, b, arm, inertia, inertia_inv):
-    """The "+" quadcopter of the seed assignment, written out independently of jaxquad."""
+    """The "+" quadcopter of the course notes, written out independently of jaxquad."""
     v, q, om = x[3:6], x[6:10], x[10:13]
     qx, qy, qz, qw = q
     thrust_dir = np.array(

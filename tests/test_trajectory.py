@@ -453,7 +453,7 @@ SEED = {
 
 
 def _seed_rhs(t, x, w):
-    """The seed assignment's equations: position, velocity, ZYX Euler angles, body rates;
+    """The course notes' equations: position, velocity, ZYX Euler angles, body rates;
     "+" layout; numpy only."""
     m, arm, k, b, inertia, g = (SEED[n] for n in ("mass", "arm", "k", "b", "inertia", "g"))
     phi, theta, psi = x[6:9]

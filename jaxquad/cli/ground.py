@@ -60,8 +60,10 @@ def add_ground_parser(sub: Any) -> None:
     car = p.add_argument_group("car (SI; required unless --preset gives them)")
     car.add_argument(
         "--preset",
-        choices=["lecture"],
-        help="the lecture's car: m 1300 kg, yaw inertia 2500 kg m^2, wheelbase 2.5 m, "
+        choices=["example", "lecture"],
+        metavar="NAME",
+        help="example: the example car of the course notes (lecture: its former name): "
+        "m 1300 kg, yaw inertia 2500 kg m^2, wheelbase 2.5 m, "
         "cg-to-rear 1.3 m, wheel radius 0.3367 m (the options below override it)",
     )
     car.add_argument("--mass", metavar="KG", type=number(), help="mass, kg")
@@ -140,15 +142,15 @@ def add_ground_parser(sub: Any) -> None:
 
 
 def _car_values(args: argparse.Namespace) -> dict[str, float]:
-    from jaxquad.extras.ground import LECTURE_CAR, validate_car
+    from jaxquad.extras.ground import EXAMPLE_CAR, validate_car
 
-    values: dict[str, float] = dict(LECTURE_CAR) if args.preset == "lecture" else {}
+    values: dict[str, float] = dict(EXAMPLE_CAR) if args.preset in ("example", "lecture") else {}
     for field, option in _CAR_OPTIONS.items():
         given = getattr(args, field)
         if given is not None:
             values[field] = given
         elif field not in values and field != "wheel_inertia":
-            raise UserError(f"{option}: required (or give --preset lecture)")
+            raise UserError(f"{option}: required (or give --preset example)")
     values.setdefault("wheel_inertia", 0.0)
     validate_car(values, _CAR_OPTIONS)
     return values

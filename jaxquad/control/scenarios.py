@@ -77,7 +77,7 @@ def _seed_hold(t: Array, hover: Array) -> Array:
 
 
 def seed004_scenario(params: Params) -> PiecewisePolicy:
-    """The seed assignment's profile, the same on every rotor:
+    """The test profile of the course notes' "+" quadcopter, the same on every rotor:
 
     w = w_hover + 70 sin(2 pi t / 4) for t < 1 s, w_hover - 77 sin(2 pi t / 4) for
     1 <= t < 2 s, w_hover afterwards, with w_hover = `hover_speed(params)`.

@@ -72,7 +72,7 @@ its axis and ``M_w`` the torque the motor applies at the driven wheels::
     M_w = F_t r_w + J_w (dv/dt) / r_w.
 
 The front wheel's spin inertia is neglected (spinning it up would need a force along the
-front wheel). The model has no tyre friction limit: at the lecture's speeds on a 20 m curve the
+front wheel). The model has no tyre friction limit: at the example's speeds on a 20 m curve the
 lateral acceleration is 2.5 g (80 km/h) to 5.7 g (120 km/h), far beyond real tyres; the figures
 are what the no-slip idealisation demands.
 
@@ -99,6 +99,10 @@ __all__ = [
     "CarTrajectory",
     "make_car",
     "validate_car",
+    "example_car",
+    "EXAMPLE_CAR",
+    "EXAMPLE_TURN_RADIUS",
+    "EXAMPLE_CASES",
     "lecture_car",
     "LECTURE_CAR",
     "LECTURE_TURN_RADIUS",
@@ -301,9 +305,9 @@ def _is_real(value: Any) -> bool:
     return not isinstance(value, bool) and isinstance(value, (int, float, np.number))
 
 
-#: The lecture's car: m 1300 kg, I_z 2500 kg m^2, l 2.5 m, CG 1.3 m ahead of the rear axle,
-#: wheel radius 0.3367 m, wheel inertia neglected.
-LECTURE_CAR = dict(
+#: The example car of the course notes on vehicle dynamics: m 1300 kg, I_z 2500 kg m^2,
+#: l 2.5 m, CG 1.3 m ahead of the rear axle, wheel radius 0.3367 m, wheel inertia neglected.
+EXAMPLE_CAR = dict(
     mass=1300.0,
     yaw_inertia=2500.0,
     wheelbase=2.5,
@@ -312,20 +316,25 @@ LECTURE_CAR = dict(
     wheel_inertia=0.0,
 )
 
-#: The lecture's curve: the rear axle on a 20 m circle, tan(delta) = l / R = 0.125.
-LECTURE_TURN_RADIUS = 20.0
+#: The example's curve: the rear axle on a 20 m circle, tan(delta) = l / R = 0.125.
+EXAMPLE_TURN_RADIUS = 20.0
 
-#: The lecture's three cases on that curve: (speed km/h, acceleration m/s^2, until km/h).
-LECTURE_CASES: dict[str, tuple[float, float, float | None]] = {
+#: The example's three cases on that curve: (speed km/h, acceleration m/s^2, until km/h).
+EXAMPLE_CASES: dict[str, tuple[float, float, float | None]] = {
     "80 km/h": (80.0, 0.0, None),
     "120 km/h": (120.0, 0.0, None),
     "80 to 120 km/h at 9.82 m/s^2": (80.0, 9.82, 120.0),
 }
 
 
-def lecture_car(dtype: Any = None) -> CarParams:
-    """The lecture's car (`LECTURE_CAR`); drive it on `LECTURE_TURN_RADIUS`."""
-    return make_car(**LECTURE_CAR, dtype=dtype)
+def example_car(dtype: Any = None) -> CarParams:
+    """The example car of the course notes (`EXAMPLE_CAR`); drive it on `EXAMPLE_TURN_RADIUS`."""
+    return make_car(**EXAMPLE_CAR, dtype=dtype)
+
+
+# Former names, kept working.
+lecture_car = example_car
+LECTURE_CAR, LECTURE_TURN_RADIUS, LECTURE_CASES = EXAMPLE_CAR, EXAMPLE_TURN_RADIUS, EXAMPLE_CASES
 
 
 def steer_for_radius(wheelbase: Array | float, radius: Array | float) -> Array:

@@ -319,7 +319,7 @@ def make_params(dtype: Any = None, terms: Terms | None = None, **values: Any) ->
       dtype: floating dtype of the leaves; default is JAX's default float (float32 unless
         x64 is enabled).
       terms: static switches; by default derived from which optional values are non-zero.
-      **values: the keys of the parameter file (see INTERFACE.md), SI units.
+      **values: the keys of the parameter file (docs/parameter-files.md), SI units.
     """
     return params_from_dict(values, dtype=dtype, terms=terms)
 
@@ -436,7 +436,7 @@ def toml_value(value: Any) -> str:
 
 
 def _plus_layout(arm: float) -> list[list[float]]:
-    """The seed assignment's "+" layout: front, right, back, left."""
+    """The "+" layout of the course notes: rotors 1-4 front, right, back, left."""
     return [[arm, 0.0, 0.0], [0.0, -arm, 0.0], [-arm, 0.0, 0.0], [0.0, arm, 0.0]]
 
 
@@ -463,7 +463,8 @@ PRESETS: dict[str, tuple[dict[str, Any], str]] = {
             "k_torque": 1.14e-7,
             "gravity": 9.81,
         },
-        "The seed quadcopter assignment: '+' layout, arm 0.225 m, no drag, instant motors.",
+        "The '+' quadcopter of the course notes on quadcopter dynamics: arm 0.225 m, no drag, "
+        "instant motors.",
     ),
     "luukkonen": (
         {

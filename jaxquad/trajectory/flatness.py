@@ -7,7 +7,7 @@ to the state and inputs:
 
 - thrust vector ``f = m (acc + g e_z)`` (plus the body drag, see below), total thrust
   ``T = |f|``, body z axis ``z_B = f / T``;
-- heading: yaw is the ZYX yaw of INTERFACE.md, so x_B lies in the vertical plane of the
+- heading: yaw is the ZYX yaw of `jaxquad.quat_to_euler`, so x_B lies in the vertical plane of the
   heading: ``y_C = (-sin yaw, cos yaw, 0)``, ``x_B = y_C x z_B / |y_C x z_B|``,
   ``y_B = z_B x x_B``, ``R = [x_B y_B z_B]`` (body -> world) = Rz(yaw) Ry(pitch) Rx(roll);
 - body rates and angular acceleration from the time derivatives of R:
