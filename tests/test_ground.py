@@ -1,5 +1,6 @@
 """The single-track car: the example cases of the course notes against an independent
-derivation, closed forms, the energy equation, kinematics, gradients, batching, and the `jaxquad ground` command."""
+derivation, closed forms, the energy equation, kinematics, gradients, batching, and the
+`jaxquad ground` command."""
 
 from __future__ import annotations
 
