@@ -11,15 +11,31 @@ from jaxquad.errors import UserError
 __all__ = ["plot_trajectory"]
 
 
-def _pyplot():
-    try:
-        import matplotlib
+class _Figures:
+    """pyplot's `figure`, `subplots` and `close` without pyplot's global state: jaxquad's
+    figures are written to files, so they neither switch a user's backend nor show up in a
+    notebook."""
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+    def __init__(self, figure_class):
+        self._figure = figure_class
+
+    def figure(self, **kwargs):
+        return self._figure(**kwargs)
+
+    def subplots(self, nrows=1, ncols=1, *, figsize=None, layout=None, **kwargs):
+        fig = self._figure(figsize=figsize, layout=layout)
+        return fig, fig.subplots(nrows, ncols, **kwargs)
+
+    def close(self, fig) -> None:
+        """Nothing to release: the figure belongs to no pyplot figure manager."""
+
+
+def _pyplot() -> _Figures:
+    try:
+        from matplotlib.figure import Figure
     except ImportError:
         raise UserError("--plot needs matplotlib: pip install 'jaxquad[plot]'") from None
-    return plt
+    return _Figures(Figure)
 
 
 def plot_trajectory(

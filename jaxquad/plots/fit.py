@@ -17,15 +17,10 @@ Array = jax.Array
 
 def plot_fit(result: FitResult, logs: Sequence[FlightLog], path: str | Path) -> None:
     """Measured against predicted states of the first log, and the loss per iteration."""
+    from jaxquad.plots import _pyplot
     from jaxquad.sysid.logs import _euler_of
 
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        raise UserError("--plot needs matplotlib: pip install 'jaxquad[plot]'") from None
+    plt = _pyplot()
     log, pred = logs[0], result.predictions[0]
     t = log.t
     panels = []
