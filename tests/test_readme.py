@@ -3,6 +3,8 @@
 import re
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -26,10 +28,33 @@ def test_readme_is_a_front_door_and_its_links_resolve():
     and the docs pages names a file or folder of the repository."""
     readme = ROOT / "README.md"
     assert len(readme.read_text().splitlines()) <= 200
-    pages = [readme, *sorted((ROOT / "docs").glob("*.md"))]
+    docs = ROOT / "docs"
+    pages = [readme, *sorted(docs.glob("*.md")), *sorted(docs.glob("api/*.md"))]
     assert len(pages) > 5
     for page in pages:
         for target in re.findall(r"\]\(([^)#\s]+)\)", page.read_text()):
             if "://" in target:
                 continue
             assert (page.parent / target).exists(), f"{page.name}: broken link {target}"
+
+
+def _nav_files(entries):
+    for entry in entries:
+        if isinstance(entry, str):
+            yield entry
+        elif isinstance(entry, dict):
+            for value in entry.values():
+                yield from _nav_files(value if isinstance(value, list) else [value])
+
+
+def test_site_navigation_names_every_page():
+    """mkdocs.yml's navigation lists every page of docs/ and every notebook, and nothing else."""
+    yaml = pytest.importorskip("yaml")
+    config = yaml.safe_load((ROOT / "mkdocs.yml").read_text())
+    nav = list(_nav_files(config["nav"]))
+    docs = ROOT / config.get("docs_dir", "docs")
+    for target in nav:
+        assert (docs / target).is_file(), f"mkdocs.yml: nav names a missing page {target}"
+    pages = {str(p.relative_to(docs)) for p in docs.rglob("*.md")}
+    pages |= {f"notebooks/{p.name}" for p in (ROOT / "notebooks").glob("*.ipynb")}
+    assert pages == set(nav), f"pages not in the nav: {sorted(pages - set(nav))}"
