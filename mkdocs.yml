@@ -65,6 +65,7 @@ plugins:
             show_root_heading: true
             show_root_full_path: true
             show_source: false
+            show_if_no_docstring: true   # every name of __all__, documented or not
             show_signature_annotations: true
             separate_signature: true
             members_order: source
