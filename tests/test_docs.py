@@ -95,26 +95,52 @@ def test_public_names_are_in_the_api_reference():
     assert not private, f"the API reference names private modules: {private}"
 
 
-@pytest.mark.skipif(
-    importlib.util.find_spec("mkdocs") is None, reason="mkdocs is not installed (the docs extra)"
-)
-def test_mkdocs_build_strict(tmp_path):
-    for plugin in ("material", "mkdocstrings_handlers.python", "mkdocs_jupyter"):
-        if importlib.util.find_spec(plugin) is None:
-            pytest.skip(f"{plugin} is not installed (pip install -e '.[docs]')")
-    result = subprocess.run(
-        [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-        env={**os.environ, "NO_MKDOCS_2_WARNING": "1"},
-    )
-    log = result.stdout + result.stderr
-    assert result.returncode == 0, log
+_SITE_PLUGINS = ("mkdocs", "material", "mkdocstrings_handlers.python", "mkdocs_jupyter")
+_MISSING = [name for name in _SITE_PLUGINS if importlib.util.find_spec(name) is None]
+
+
+@pytest.fixture(scope="module")
+def site_build(tmp_path_factory):
+    """`mkdocs build --strict` in a subprocess, started once for the module; its log file."""
+    if _MISSING:
+        yield None
+        return
+    out = tmp_path_factory.mktemp("site")
+    log = out / "build.log"
+    with open(log, "w") as sink:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(out / "site")],
+            cwd=ROOT,
+            stdout=sink,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, "NO_MKDOCS_2_WARNING": "1"},
+        )
+    try:
+        yield proc, out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _build_the_site_alongside(request):
+    """Start the site's build before the snippets run: it mostly needs the core that JAX's
+    compiler leaves idle, so the build adds little to the suite's wall time."""
+    if any(item.name == "test_mkdocs_build_strict" for item in request.session.items):
+        request.getfixturevalue("site_build")
+
+
+def test_mkdocs_build_strict(site_build):
+    if site_build is None:
+        pytest.skip(f"{', '.join(_MISSING)} not installed (pip install -e '.[docs]')")
+    proc, out = site_build
+    returncode = proc.wait(timeout=300)
+    log = (out / "build.log").read_text()
+    assert returncode == 0, log
     assert "WARNING" not in log, log
-    assert (tmp_path / "api" / "jaxquad" / "index.html").exists()
-    assert (tmp_path / "notebooks" / "01_quickstart" / "index.html").exists()
+    assert (out / "site" / "api" / "jaxquad" / "index.html").exists()
+    assert (out / "site" / "notebooks" / "01_quickstart" / "index.html").exists()
 
 
 def _plots(source: str) -> bool:
