@@ -20,10 +20,10 @@ import time
 
 import jax
 import jax.numpy as jnp
+from measure import scan_body_fusions
 
 import jaxquad as jq
 from jaxquad import control
-from jaxquad.bench import _scan_body_fusions
 
 
 def _problem(n: int):
@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> None:
     for (name, mode), (compiled, compile_s, times) in runs.items():
         rate = args.n * args.steps / statistics.median(times) / 1e6
         hlo = compiled.as_text()
-        kernels = _scan_body_fusions(hlo, args.steps)
+        kernels = scan_body_fusions(hlo, args.steps)
         dots = len(re.findall(r"= \S+ dot\(", hlo))
         print(f"{name:10s} {mode:9s} {rate:9.2f} {compile_s:9.2f} {kernels} (dots: {dots})")
     print("load:", os.getloadavg())

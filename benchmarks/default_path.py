@@ -92,12 +92,13 @@ def loss(p, s, c):
 measure("gradient", jax.value_and_grad(loss), (per_vehicle, sg, wg), n * 500, repeats=3)
 
 try:
-    from jaxquad.bench import _crazyflow_sim
+    sys.path.insert(0, sys.argv[3])  # benchmarks/
+    from peers import crazyflow_sim
     from crazyflow.control import Control
     from crazyflow.sim import Sim
     from crazyflow.sim.integration import Integrator
 
-    sim, rpm = _crazyflow_sim(cf, n, 2e-3, "rk4", jax.tree.map(np.asarray, s0))
+    sim, rpm = crazyflow_sim(cf, n, 2e-3, "rk4", jax.tree.map(np.asarray, s0))
     sim.rotor_vel_control(jnp.asarray(np.asarray(w[:, 0])[:, None, :] * rpm))
     data = sim.data
     measure("crazyflow_rk4_open", lambda d: sim._step(d, n_steps=1000), (data,), n * 1000)
@@ -137,7 +138,7 @@ def _child(code: str, mode: str, repeats: int, devices: int | None = None) -> di
     if devices:
         env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
     proc = subprocess.run(
-        [sys.executable, "-c", _COMMON + code, mode, str(repeats)],
+        [sys.executable, "-c", _COMMON + code, mode, str(repeats), str(Path(__file__).parent)],
         capture_output=True,
         text=True,
         env=env,

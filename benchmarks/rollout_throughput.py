@@ -1,8 +1,8 @@
 """Forward rollout throughput of `jaxquad.batch_rollout` against the hand-written NumPy RK4.
 
-Kept for its command line; the measurement is `jaxquad bench` (jaxquad.bench), restricted to
-RK4 and the NumPy baseline, on the seed004 quadcopter with instant rotors (the vehicle this
-script always used):
+Kept for its command line; the measurement is benchmarks/bench.py's (benchmarks/harness.py),
+restricted to RK4 and the NumPy baseline, on the seed004 quadcopter with instant rotors (the
+vehicle this script always used):
 
     python benchmarks/rollout_throughput.py --n 1 100 1000 --steps 1000 --repeats 5 [--x64]
 """
@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from jaxquad.cli import main
+from bench import main
 
 
 def _args(argv: list[str]) -> list[str]:
@@ -24,7 +24,7 @@ def _args(argv: list[str]) -> list[str]:
     parser.add_argument("--x64", action="store_true", help="float64 (default float32)")
     parser.add_argument("--json", help="also write the results to this file")
     args = parser.parse_args(argv)
-    out = ["bench", "--n", *args.n, "--steps", args.steps, "--dt", args.dt]
+    out = ["--n", *args.n, "--steps", args.steps, "--dt", args.dt]
     out += ["--repeats", args.repeats, "--method", "rk4", "--baselines", "numpy"]
     out += ["--terms", "none", "--dtype", "float64" if args.x64 else "float32"]
     if args.json:

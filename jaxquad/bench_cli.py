@@ -1,5 +1,4 @@
-"""`jaxquad bench`: rollout throughput against N, compile time, memory, gradients, devices,
-and the baselines, measured in one run (see `jaxquad.bench`)."""
+"""`jaxquad bench`: how fast jaxquad's rollouts run on this machine (see `jaxquad.bench`)."""
 
 from __future__ import annotations
 
@@ -25,124 +24,68 @@ def _sizes(text: str) -> list[int]:
 
 def add_bench_parser(sub) -> None:
     """Add the `bench` command to the `jaxquad` subparsers."""
-    from jaxquad.bench import BASELINES, TERM_NAMES, BenchOptions
+    from jaxquad.bench import PEERS, QUICK, TERM_NAMES, BenchOptions
 
     d = BenchOptions()
     bench = sub.add_parser(
         "bench",
-        help="measure rollout throughput against the number of vehicles, with baselines",
-        description="Time jaxquad.batch_rollout (jit with jaxquad.COMPILER_OPTIONS, final "
-        "state only; compiled apart, then the median of --repeats runs; the process runs with "
-        "jaxquad.XLA_FLAGS added to XLA_FLAGS unless JAXQUAD_XLA_FLAGS=0, as do the baselines) "
-        "on the seed004 "
-        "quadcopter against the batch size N, "
-        "with compile time and memory per vehicle, and the baselines in the same run: a "
-        "hand-written batch-last RK4 in NumPy and in JAX, scipy solve_ivp per vehicle, and, "
-        "when installed (pip install 'jaxquad[bench]'), crazyflow 0.4.0 and RotorPy 3.0.0. "
-        "Prints a table; --json and --plot write the results.",
+        help="measure jaxquad's rollout throughput against the number of vehicles",
+        description="Time jaxquad.batch_rollout on this machine (jit with "
+        "jaxquad.COMPILER_OPTIONS, final state only, compiled apart, the median of "
+        f"{d.compile_repeats} compiles from empty caches; then the median of --repeats runs, "
+        "block_until_ready, as vehicle-steps per second) on the seed004 quadcopter against the "
+        "batch size N, with XLA's bytes per vehicle, and optionally the gradient. The process "
+        "runs with jaxquad.XLA_FLAGS added to XLA_FLAGS unless JAXQUAD_XLA_FLAGS=0. Prints a "
+        "table; --json and --plot write the results. The comparison with the peers (NumPy and "
+        f"JAX hand-written RK4, scipy solve_ivp, crazyflow, RotorPy): {PEERS}.",
     )
-    bench.add_argument(
-        "--n",
-        metavar="N",
-        nargs="+",
-        type=_sizes,
-        help=f"batch sizes, space or comma separated (default {','.join(map(str, d.n))})",
-    )
-    bench.add_argument(
-        "--steps",
-        metavar="T",
-        type=integer(1),
-        help=f"steps per rollout (default {d.steps})",
-    )
-    bench.add_argument(
-        "--dt", metavar="S", type=number("positive"), help=f"step, s (default {d.dt:g})"
-    )
-    bench.add_argument(
-        "--repeats",
-        metavar="K",
-        type=integer(1),
-        help=f"timed runs per measurement, the median is reported (default {d.repeats}; "
-        "the slow baselines run at most 3; crazyflow's gradient is timed in turn with "
-        "jaxquad's, K runs each)",
-    )
-    bench.add_argument("--method", choices=["rk4", "euler", "all"], help="integrator (default all)")
-    bench.add_argument(
-        "--dtype", choices=["float32", "float64", "all"], help="precision (default all)"
-    )
-    bench.add_argument(
-        "--baselines",
-        metavar="LIST",
-        type=name_list(BASELINES),
-        help=f"comma-separated from {','.join(BASELINES)}, or all (default) or none; "
-        "baselines that are not installed are skipped with a note",
-    )
-    bench.add_argument(
-        "--terms",
-        metavar="LIST",
-        type=name_list(TERM_NAMES),
-        help="optional force terms switched on for the seed004 vehicle, comma-separated from "
-        f"{','.join(TERM_NAMES)}, or all or none (default motor_lag)",
-    )
-    bench.add_argument(
-        "--devices",
-        metavar="D",
-        type=integer(1),
-        help="also time D CPU devices against 1 (a child process with "
-        "XLA_FLAGS=--xla_force_host_platform_device_count=D; first method and dtype, "
-        "N >= 1000); default 1: no sharded run",
-    )
-    bench.add_argument(
-        "--grad",
-        action="store_true",
-        help="also time value_and_grad of a rollout loss with respect to the parameters",
-    )
-    bench.add_argument(
-        "--grad-n",
-        metavar="N",
-        type=integer(1),
-        help=f"vehicles of the gradient run (default {d.grad_n})",
-    )
-    bench.add_argument(
-        "--grad-steps",
-        metavar="T",
-        type=integer(1),
-        help=f"steps of the gradient run (default {d.grad_steps})",
-    )
-    bench.add_argument("--json", metavar="FILE", type=Path, help="write the results as JSON")
-    bench.add_argument(
-        "--plot", metavar="FILE.png", type=Path, help="plot throughput against N (log-log)"
-    )
-    bench.add_argument(
-        "--quick",
-        action="store_true",
-        help="a tiny configuration that runs in seconds (N 2 and 8, 20 steps, RK4 float32, "
-        "NumPy baseline); options given as well override it",
-    )
+    add = bench.add_argument
+    sizes = f"batch sizes, comma or space separated (default {','.join(map(str, d.n))})"
+    add("--n", metavar="N", nargs="+", type=_sizes, help=sizes)
+    terms = f"{','.join(TERM_NAMES)}, or all or none (default motor_lag)"
+    for flag, metavar, kind, text in (
+        ("--steps", "T", integer(1), f"steps per rollout (default {d.steps})"),
+        ("--dt", "S", number("positive"), f"step, s (default {d.dt:g})"),
+        ("--repeats", "K", integer(1), f"timed runs, the median is reported (default {d.repeats})"),
+        ("--terms", "LIST", name_list(TERM_NAMES), f"seed004's optional force terms: {terms}"),
+        ("--grad-n", "N", integer(1), f"vehicles of the gradient run (default {d.grad_n})"),
+        ("--grad-steps", "T", integer(1), f"steps of the gradient run (default {d.grad_steps})"),
+        ("--json", "FILE", Path, "write the results as JSON"),
+        ("--plot", "FILE.png", Path, "plot throughput against N (log-log)"),
+    ):
+        add(flag, metavar=metavar, type=kind, help=text)
+    add("--method", choices=["rk4", "euler", "all"], help="integrator (default all)")
+    add("--dtype", choices=["float32", "float64", "all"], help="precision (default all)")
+    grad = "also time value_and_grad of a rollout loss with respect to the parameters"
+    add("--grad", action="store_true", help=grad)
+    quick = f"N {' and '.join(map(str, QUICK.n))}, {QUICK.steps} steps, RK4 float32, one compile"
+    add("--quick", action="store_true", help=f"a tiny run ({quick}); other options override it")
+    for moved in ("--baselines", "--devices"):  # refused with a pointer to the full benchmark
+        add(moved, help=argparse.SUPPRESS)
     bench.set_defaults(func=_cmd_bench)
 
 
 def _options(args: argparse.Namespace):
-    from jaxquad.bench import QUICK, BenchOptions
+    from jaxquad.bench import PEERS, QUICK, BenchOptions
 
-    base = QUICK if args.quick else BenchOptions()
+    for name in ("baselines", "devices"):
+        if getattr(args, name) is not None:
+            raise UserError(f"--{name}: the peer baselines and CPU devices are in {PEERS}")
+    if (args.grad_n is not None or args.grad_steps is not None) and not args.grad:
+        raise UserError("--grad-n/--grad-steps: only with --grad")
     changes = {}
     if args.n is not None:
         changes["n"] = tuple(dict.fromkeys(n for group in args.n for n in group))
-    for name in ("steps", "dt", "repeats", "baselines", "terms", "devices", "grad_n"):
-        value = getattr(args, name)
-        if value is not None:
-            changes[name] = value
-    if args.grad_steps is not None:
-        changes["grad_steps"] = args.grad_steps
+    for name in ("steps", "dt", "repeats", "terms", "grad_n", "grad_steps"):
+        if getattr(args, name) is not None:
+            changes[name] = getattr(args, name)
     if args.method is not None:
         changes["methods"] = ("rk4", "euler") if args.method == "all" else (args.method,)
     if args.dtype is not None:
         changes["dtypes"] = ("float32", "float64") if args.dtype == "all" else (args.dtype,)
     if args.grad:
         changes["grad"] = True
-    if (args.grad_n is not None or args.grad_steps is not None) and not args.grad:
-        raise UserError("--grad-n/--grad-steps: only with --grad")
-    return dataclasses.replace(base, **changes)
+    return dataclasses.replace(QUICK if args.quick else BenchOptions(), **changes)
 
 
 def _check_output(option: str, path: Path | None, suffix: str) -> None:
@@ -159,22 +102,22 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     _check_output("--plot", args.plot, ".png")
     opts = _options(args)
     if args.plot is not None:
-        from jaxquad.plots import _pyplot
-
-        _pyplot()  # refuse now, not after the run, when matplotlib is missing
+        try:  # refuse now, not after the run
+            import matplotlib  # noqa: F401
+        except ImportError:
+            raise UserError("--plot needs matplotlib: pip install 'jaxquad[plot]'") from None
 
     from jaxquad.bench import format_table, plot_throughput, run_bench
 
     results = run_bench(opts)
     print(format_table(results))
-    if args.json is not None:
-        try:
-            args.json.write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
-        except OSError as exc:
-            raise UserError(f"--json {args.json}: cannot write ({exc.strerror or exc})") from None
-    if args.plot is not None:
-        try:
-            plot_throughput(results, args.plot)
-        except OSError as exc:
-            raise UserError(f"--plot {args.plot}: cannot write ({exc.strerror or exc})") from None
+    for option, path, write in (
+        ("--json", args.json, lambda p: p.write_text(json.dumps(results, indent=2) + "\n")),
+        ("--plot", args.plot, lambda p: plot_throughput(results, p)),
+    ):
+        if path is not None:
+            try:
+                write(path)
+            except OSError as exc:
+                raise UserError(f"{option} {path}: cannot write ({exc.strerror or exc})") from None
     return 0
