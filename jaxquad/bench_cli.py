@@ -7,8 +7,8 @@ import dataclasses
 import json
 from pathlib import Path
 
+from jaxquad import UserError
 from jaxquad.cli_options import integer, name_list, number
-from jaxquad.errors import UserError
 
 __all__ = ["add_bench_parser"]
 
