@@ -2,8 +2,6 @@ site_name: jaxquad
 site_description: Batched, differentiable multirotor dynamics in JAX
 docs_dir: docs
 strict: true
-hooks:
-  - docs/hooks.py
 
 theme:
   name: material

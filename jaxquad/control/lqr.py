@@ -116,8 +116,10 @@ def lqr(a: Any, b: Any, q: Any, r: Any) -> np.ndarray:
     imaginary axis).
 
     Args:
-      a: (n, n), b: (n, m), q: (n, n) symmetric positive semi-definite, r: (m, m) positive
-      definite.
+      a: (n, n) state matrix.
+      b: (n, m) input matrix.
+      q: (n, n) state weight, symmetric positive semi-definite.
+      r: (m, m) input weight, positive definite.
 
     Returns:
       K: (m, n) float64.

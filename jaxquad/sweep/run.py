@@ -125,11 +125,11 @@ def run_sweep(
       resume: finish the sweep already in `out` (its study must equal `study`); without it,
         a folder that already holds a sweep is an error.
       devices: devices to run on (default: all local devices).
-      process_index, process_count: this process's share of a multi-process sweep (default:
-        ``jax.process_index()`` and ``jax.process_count()``): chunk k runs on process
-        k mod count; every process writes into the same `out` (a shared file system), and
-        process 0 waits for all chunks, merges them and returns the summary (the others
-        return None).
+      process_index: this process's index in a multi-process sweep (default
+        ``jax.process_index()``): chunk k runs on process k mod count; every process writes
+        into the same `out` (a shared file system), and process 0 waits for all chunks,
+        merges them and returns the summary (the others return None).
+      process_count: the number of processes (default ``jax.process_count()``).
     """
     _check_precision(study)
     out = Path(out)
