@@ -153,7 +153,7 @@ def test_a_vehicles_draws_depend_only_on_the_seed_and_its_index(seed, start, len
 def test_draws_have_the_study_spread_and_a_valid_start():
     study = sweep.default_study().replace(n=40_000, seed=3)
     s = sweep.sample_vehicles(study)
-    nominal = jq.params.PRESETS["crazyflie"][0]  # the float64 values
+    nominal = jq.multirotor.params.PRESETS["crazyflie"][0]  # the float64 values
     for key, spread in (("mass", 0.1), ("k_thrust", 0.05), ("motor_tau", 0.2)):
         f = s[key] / nominal[key]
         assert abs(f.mean() - 1.0) < 4 * spread / math.sqrt(study.n)

@@ -24,6 +24,7 @@ from scipy.integrate import solve_ivp
 import jaxquad
 from jaxquad import flatness, trajectory
 from jaxquad.cli import main
+from jaxquad.trajectory import polynomial
 
 COLUMNS4 = "t,x,y,z,vx,vy,vz,qx,qy,qz,qw,p,q,r,w1,w2,w3,w4,roll,pitch,yaw".split(",")
 RADIUS, HEIGHT, DURATION, DT = 2.0, 1.0, 6.0, 1e-3
@@ -205,7 +206,7 @@ def test_min_snap_is_the_minimum_of_the_snap_qp():
     for i in range(m):
         cost[8 * i : 8 * i + 8, 8 * i : 8 * i + 8] = _snap_cost_matrix(h[i])
     rows = []
-    full = trajectory.min_snap_system(TIMES)
+    full = polynomial.min_snap_system(TIMES)
     # Positions and end rest conditions are the first 2m + 6 rows; continuity up to jerk only.
     rows = list(full[: 2 * m + 6])
     for i in range(1, m):
