@@ -5,9 +5,7 @@ formed, and that the peers compute what batch_rollout computes."""
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import io
 import json
 import os
 import sys
@@ -20,7 +18,6 @@ import pytest
 
 import jaxquad
 from jaxquad import bench
-from jaxquad.cli import main
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 sys.path.insert(0, str(BENCHMARKS))
@@ -29,15 +26,9 @@ import harness  # noqa: E402  (benchmarks/, by path)
 import measure  # noqa: E402
 import peers  # noqa: E402
 import report  # noqa: E402
+from helpers import run  # noqa: E402
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-
-
-def run(argv: list[str]) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main([str(a) for a in argv])
-    return rc, out.getvalue(), err.getvalue()
 
 
 # --------------------------------------------------------------------------- jaxquad bench

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import math
 import os
@@ -14,6 +12,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import run
 
 import jaxquad
 from jaxquad.cli import main
@@ -22,14 +21,6 @@ COLUMNS4 = "t,x,y,z,vx,vy,vz,qx,qy,qz,qw,p,q,r,w1,w2,w3,w4,roll,pitch,yaw".split
 PRESET_NAMES = ("seed004", "luukkonen", "crazyflie", "hexacopter", "octocopter")
 DURATION, DT, STEPS = 0.2, 0.005, 40
 SHORT = ["--duration", str(DURATION), "--dt", str(DT)]
-
-
-def run(argv: list[str]) -> tuple[int, str, str]:
-    """main(argv) with stdout and stderr captured."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main([str(a) for a in argv])
-    return rc, out.getvalue(), err.getvalue()
 
 
 def simulate_ok(*argv: object) -> None:

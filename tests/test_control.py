@@ -7,9 +7,7 @@ flights from several initial states, of a batch of vehicles or with other gains 
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import io
 import json
 import math
 
@@ -17,11 +15,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import run
 from scipy.linalg import solve_continuous_are
 from scipy.spatial.transform import Rotation
 
 import jaxquad as jq
-from jaxquad.cli import main
 from jaxquad.fast import scan_rollout_jit
 
 RECOVERY_PRESETS = ["seed004", "hexacopter", "crazyflie"]
@@ -372,13 +370,6 @@ def test_lqr_hover_brings_perturbed_vehicles_back_in_the_full_nonlinear_model():
 
 
 # --------------------------------------------------------------------------- command line
-
-
-def run(argv):
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main([str(a) for a in argv])
-    return rc, out.getvalue(), err.getvalue()
 
 
 def test_cli_simulate_se3_tracks_the_circle(tmp_path):

@@ -4,8 +4,6 @@ derivation, closed forms, the energy equation, kinematics, gradients, batching, 
 
 from __future__ import annotations
 
-import contextlib
-import io
 import math
 from pathlib import Path
 
@@ -13,9 +11,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import run as run_cli
 
 import jaxquad
-from jaxquad.cli import main
 from jaxquad.errors import UserError
 from jaxquad.extras.ground import (
     EXAMPLE_CAR,
@@ -406,13 +404,6 @@ def test_make_car_refuses_bad_values():
 
 
 # --------------------------------------------------------------------------- command line
-
-
-def run_cli(argv: list[object]) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main([str(a) for a in argv])
-    return rc, out.getvalue(), err.getvalue()
 
 
 def read_csv(path: Path) -> dict[str, np.ndarray]:

@@ -3,14 +3,12 @@ the line and the column (also through `jaxquad identify`, without a traceback)."
 
 from __future__ import annotations
 
-import contextlib
-import io
 import math
 
 import numpy as np
 import pytest
+from helpers import run as _run
 
-from jaxquad.cli import main
 from jaxquad.errors import UserError
 from jaxquad.sysid.logs import FlightLog, log_columns, read_log, write_log
 
@@ -221,13 +219,6 @@ def test_bad_units_refused(tmp_path):
     write_log(path, _log())
     with pytest.raises(UserError, match="--rotor-units"):
         read_log(path, 4, rotor_units="deg/s")
-
-
-def _run(argv) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main([str(a) for a in argv])
-    return rc, out.getvalue(), err.getvalue()
 
 
 @pytest.mark.parametrize("case", ["non-finite", "missing rotor", "time repeats"])

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import math
 
@@ -11,9 +9,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import run as run_cli
 
 import jaxquad
-from jaxquad.cli import main
 from jaxquad.errors import UserError
 from jaxquad.extras.motor import (
     RPM_PER_VOLT,
@@ -276,13 +274,6 @@ def test_make_motor_and_battery_refuse_bad_values():
 
 
 # --------------------------------------------------------------------------- command line
-
-
-def run_cli(argv: list[object]) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main([str(a) for a in argv])
-    return rc, out.getvalue(), err.getvalue()
 
 
 SIZE = ["size", "--mass", 1.2, "--rotors", 4, "--rotor-radius", 0.12, "--thrust-ratio", 2.0,

@@ -8,10 +8,8 @@ assignment's Euler-angle equations), stay on the reference circle.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
-import io
 import math
 from pathlib import Path
 
@@ -19,23 +17,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import run
 from scipy.integrate import solve_ivp
 
 import jaxquad
 from jaxquad import flatness, trajectory
-from jaxquad.cli import main
 from jaxquad.trajectory import polynomial
 
 COLUMNS4 = "t,x,y,z,vx,vy,vz,qx,qy,qz,qw,p,q,r,w1,w2,w3,w4,roll,pitch,yaw".split(",")
 RADIUS, HEIGHT, DURATION, DT = 2.0, 1.0, 6.0, 1e-3
 STEPS = round(DURATION / DT)
-
-
-def run(argv: list[object]) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main([str(a) for a in argv])
-    return rc, out.getvalue(), err.getvalue()
 
 
 def read_csv(path: Path) -> tuple[list[str], np.ndarray]:
