@@ -435,6 +435,7 @@ def _console_script() -> list[str]:
     return [str(script)] if script.exists() else [sys.executable, "-m", "jaxquad.cli"]
 
 
+@pytest.mark.multiprocess
 @pytest.mark.parametrize(
     ("argv", "fragments"),
     [

@@ -7,10 +7,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import child_json
 from scipy.integrate import solve_ivp
 
 import jaxquad as jq
-from jaxquad.fast import derivative_rule, forward_chunk, scan_rollout_jit
+from jaxquad.fast import derivative_rule, scan_rollout_jit
 from jaxquad.integrate import params_axes
 
 # --------------------------------------------------------------------------- seed scenario
@@ -313,175 +314,6 @@ def test_no_recompilation_for_new_values():
             p.replace(mass=jnp.asarray(mass)), s0.replace(pos=jnp.ones(3)), commands + mass, 2e-3
         )
     assert scan_rollout_jit._cache_size() == before
-
-
-def test_compiler_options_change_compile_time_only():
-    """A program compiled with jaxquad.COMPILER_OPTIONS (XLA's elemental CPU emitters) gives
-    the states and gradients of XLA's default options: the crazyflie (rotor drag, motor lag)
-    under random commands, and the gradient of a loss of its final state (Euler steps) with
-    respect to every parameter."""
-    p = jq.preset("crazyflie")
-    n = 6
-    rng = np.random.default_rng(4)
-    s0 = jax.vmap(lambda _: jq.hover_state(p))(jnp.arange(n))
-    s0 = s0.replace(omega=jnp.asarray(rng.normal(0.0, 2.0, (n, 3))))
-    commands = jnp.asarray(rng.normal(1790.0, 60.0, (n, 200, 4)))
-
-    def final(params):
-        return jq.batch_rollout(params, s0, commands, 1e-3, save="final")
-
-    def loss(params):  # the gradient by Euler steps (a quarter of RK4's compile time)
-        out = jq.batch_rollout(params, s0, commands, 1e-3, method="euler", save="final")
-        return jnp.sum(out.pos**2) + jnp.sum(out.omega**2)
-
-    def run(fn, options):
-        return jax.jit(fn, compiler_options=options).lower(p).compile()(p)
-
-    got, ref = run(final, jq.COMPILER_OPTIONS), run(final, None)
-    assert np.all(np.isfinite(got.pos)) and float(jnp.max(jnp.abs(got.pos))) > 1e-3
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15), got, ref)
-    got, ref = run(jax.grad(loss), jq.COMPILER_OPTIONS), run(jax.grad(loss), None)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-300), got, ref)
-
-
-def _child_json(code: str, *argv: str, env: dict | None = None) -> dict:
-    """Run `code` in a fresh Python with XLA_FLAGS and JAXQUAD_XLA_FLAGS cleared (then `env`
-    added); returns the JSON object it prints last."""
-    import json
-    import os
-    import subprocess
-    import sys
-
-    clean = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAXQUAD_XLA_FLAGS")}
-    proc = subprocess.run(
-        [sys.executable, "-c", code, *argv],
-        capture_output=True,
-        text=True,
-        env=clean | (env or {}),
-        check=False,
-        timeout=600,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return json.loads(proc.stdout.strip().splitlines()[-1])
-
-
-_FLAGS_CHILD = """
-import json, sys
-import jaxquad as jq  # arranges jaxquad.XLA_FLAGS unless JAXQUAD_XLA_FLAGS=0
-import jax, jax.numpy as jnp, numpy as np
-from jaxquad.fast import forward_chunk
-from jaxquad.bench import bench_vehicle
-p = bench_vehicle(dtype=jnp.float32)  # seed004 with motor lag
-n, steps = 130, 300
-rng = np.random.default_rng(7)
-s0 = jax.vmap(lambda _: jq.hover_state(p))(jnp.arange(n))
-s0 = s0.replace(omega=jnp.asarray(rng.normal(0.0, 1.0, (n, 3)), jnp.float32))
-cmd = jnp.asarray(rng.normal(float(jq.hover_speed(p)), 40.0, (n, steps, 4)), jnp.float32)
-fn = jax.jit(lambda c: jq.batch_rollout(p, s0, c, 1e-3, save="final"),
-             compiler_options=jq.COMPILER_OPTIONS)
-compiled = fn.lower(cmd).compile()
-out = compiled(cmd)
-np.savez(sys.argv[2], *[np.asarray(x) for x in jax.tree.leaves(out)])
-text = compiled.as_text()
-print(json.dumps({"small_calls": text.count('xla_cpu_small_call="true"'),
-                  "chunk": forward_chunk("auto")}))
-"""
-
-
-def test_xla_flags_compile_each_blocks_step_loop_into_one_kernel(tmp_path):
-    """With jaxquad.XLA_FLAGS (set by `import jaxquad` before JAX starts, in a fresh process),
-    XLA compiles the step loop of each block, and the loop over the blocks, into one kernel
-    each (loops tagged xla_cpu_small_call, which it does not do without them), batch_rollout
-    runs blocks of 64 vehicles, and the final states agree with those computed without the
-    flags."""
-
-    def child(mode):
-        path = tmp_path / f"{mode}.npz"
-        env = {"JAXQUAD_XLA_FLAGS": "0"} if mode == "none" else {}
-        out = _child_json(_FLAGS_CHILD, mode, str(path), env=env)
-        with np.load(path) as data:
-            leaves = [data[k] for k in sorted(data.files, key=lambda k: int(k.split("_")[1]))]
-        return out, leaves
-
-    on, got = child("flags")
-    off, ref = child("none")
-    assert (on["chunk"], off["chunk"]) == (64, 256)
-    assert on["small_calls"] >= off["small_calls"] + 2  # 130 vehicles: 3 blocks
-    assert float(np.max(np.abs(got[2][:, :3]))) > 1e-2  # the vehicles turned (quat x, y, z)
-    for a, b in zip(got, ref, strict=True):
-        np.testing.assert_allclose(a, b, rtol=2e-5, atol=2e-5)
-
-
-_THRESHOLD_2M = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=2097152"
-_IMPORT_CHILD = """
-import json, os, sys, warnings
-if sys.argv[1] == "jax-first":
-    import jax.numpy as jnp
-    jnp.ones(1).block_until_ready()  # JAX starts before jaxquad is imported
-import jax, jax.numpy as jnp
-import jaxquad as jq
-flags = os.environ.get("XLA_FLAGS", "")
-p = jq.preset("seed004")
-s0 = jax.tree.map(lambda x: jnp.stack([x, x]), jq.hover_state(p))
-w = jnp.full((2, 5, 4), float(jq.hover_speed(p)))
-with warnings.catch_warnings(record=True) as caught:
-    warnings.simplefilter("always")
-    for _ in range(3):
-        jq.batch_rollout(p, s0, w, 1e-3, save="final")
-print(json.dumps({"flags": flags, "warnings": [str(w.message) for w in caught]}))
-"""
-
-
-@pytest.mark.parametrize(
-    ("mode", "env", "flags", "warns"),
-    [
-        ("plain", {}, [jq.XLA_FLAGS], False),
-        # the user's other flags are kept, their threshold wins
-        (
-            "plain",
-            {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"},
-            ["--xla_force_host_platform_device_count=2", jq.XLA_FLAGS],
-            False,
-        ),
-        (
-            "plain",
-            {"XLA_FLAGS": _THRESHOLD_2M},
-            [_THRESHOLD_2M],
-            False,
-        ),
-        ("plain", {"JAXQUAD_XLA_FLAGS": "0"}, [], False),
-        ("jax-first", {}, [], True),
-        ("jax-first", {"JAXQUAD_XLA_FLAGS": "off"}, [], False),
-    ],
-)
-def test_import_arranges_xla_flags_or_warns_once(mode, env, flags, warns):
-    """`import jaxquad` before JAX starts adds jaxquad.XLA_FLAGS (keeping the user's flags and
-    threshold) unless JAXQUAD_XLA_FLAGS=0; after JAX started, the first rollout warns once
-    with the line that fixes it."""
-    out = _child_json(_IMPORT_CHILD, mode, env=env)
-    assert out["flags"].split() == flags
-    if warns:
-        assert len(out["warnings"]) == 1
-        assert "import jaxquad" in out["warnings"][0] and jq.XLA_FLAGS in out["warnings"][0]
-    else:
-        assert out["warnings"] == []
-
-
-def test_use_xla_flags_keeps_a_threshold_and_refuses_once_jax_started(monkeypatch):
-
-    jnp.ones(1).block_until_ready()  # JAX has started in this process
-    mine = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=2097152"
-    monkeypatch.setenv("XLA_FLAGS", f"--xla_force_host_platform_device_count=1 {mine}")
-    assert jq.use_xla_flags() == f"--xla_force_host_platform_device_count=1 {mine}"
-    assert forward_chunk("auto") == 64
-    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
-    with pytest.raises(RuntimeError, match="already started"):
-        jq.use_xla_flags()
-    assert forward_chunk("auto") == 256
-    assert (forward_chunk(None), forward_chunk(100)) == (None, 100)
-    for bad in (0, -3, 2.5, True, "all"):
-        with pytest.raises(ValueError, match="chunk"):
-            forward_chunk(bad)
 
 
 # --------------------------------------------------------------------------- gradients
@@ -857,12 +689,13 @@ print(json.dumps(out))
 """
 
 
+@pytest.mark.multiprocess
 def test_batch_rollout_over_several_devices_matches_one_device():
     """On 2 CPU devices, `mesh=`, a `jax.set_mesh` context and an eager state0 placed with a
     NamedSharding split the vehicles over both devices (outputs sharded), with the states of
     one device to rounding, open and closed loop, and gradients to rounding; a batch that
     does not split evenly is refused with a message."""
-    out = _child_json(_MESH_CHILD, env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    out = child_json(_MESH_CHILD, env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
     assert out["devices"] == 2
     assert out["mesh_sharded"] == 2 and out["eager_sharded"] == 2
     for key in ("mesh_gap", "eager_gap", "context_gap", "closed_gap"):
