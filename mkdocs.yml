@@ -88,7 +88,7 @@ nav:
       - Monte Carlo: notebooks/02_monte_carlo.ipynb
       - Trajectory tracking: notebooks/03_trajectory_tracking.ipynb
       - System identification: notebooks/04_system_identification.ipynb
-      - Car, sizing and motors: notebooks/05_seed_models.ipynb
+      - Car, sizing and motors: notebooks/05_car_sizing_motors.ipynb
   - API reference:
       - Overview: api/index.md
       - jaxquad: api/jaxquad.md
