@@ -1,5 +1,5 @@
-"""What the controllers share: the pytree dataclass helpers, small vector algebra written out
-for XLA:CPU, and the reference a controller tracks (`reference(t)` -> flat outputs)."""
+"""What the controllers share: small vector algebra written out for XLA:CPU, and the
+reference a controller tracks (`reference(t)` -> flat outputs)."""
 
 from __future__ import annotations
 
@@ -14,21 +14,6 @@ from jaxquad.trajectory.flatness import body_frame
 from jaxquad.trajectory.polynomial import FlatOutput, Hover
 
 Array = jax.Array
-
-
-def _pytree(cls):
-    """Register a frozen dataclass as a pytree; fields with metadata static=True are static."""
-    fields = dataclasses.fields(cls)
-    jax.tree_util.register_dataclass(
-        cls,
-        data_fields=[f.name for f in fields if not f.metadata.get("static", False)],
-        meta_fields=[f.name for f in fields if f.metadata.get("static", False)],
-    )
-    return cls
-
-
-def _static(default: Any = dataclasses.MISSING) -> Any:
-    return dataclasses.field(default=default, metadata={"static": True})
 
 
 def _astype(tree: Any, dtype: Any) -> Any:

@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
-from jaxquad.control.common import _pytree, _Replace
+from jaxquad._pytree import pytree_dataclass
+from jaxquad.control.common import _Replace
 from jaxquad.multirotor.policy import Policy
 from jaxquad.multirotor.state import (
     State,
@@ -18,8 +18,7 @@ from jaxquad.multirotor.state import (
 Array = jax.Array
 
 
-@_pytree
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class HoldMemory:
     """Memory of `SampleAndHold`: the inner policy's memory, the held command (R,) and the
     time of the next sample ()."""
@@ -29,8 +28,7 @@ class HoldMemory:
     next_time: Array
 
 
-@_pytree
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class SampleAndHold(Policy, _Replace):
     """Run `policy` at a discrete rate: sample and hold its command every `period` seconds.
 

@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxquad.control.common import _astype, _dot3, _matvec, _pytree, _Replace, _static
+from jaxquad._pytree import pytree_dataclass, static_field
+from jaxquad.control.common import _astype, _dot3, _matvec, _Replace
 from jaxquad.control.mixer import make_mixer
 from jaxquad.multirotor.dynamics import dynamics, hover_state
 from jaxquad.multirotor.params import Params
@@ -149,8 +149,7 @@ def lqr(a: Any, b: Any, q: Any, r: Any) -> np.ndarray:
     return k
 
 
-@_pytree
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class LQRHover(Policy, _Replace):
     """Linear-quadratic regulator about a hover trim: u = command0 - K error_state(trim, x).
 
@@ -170,7 +169,7 @@ class LQRHover(Policy, _Replace):
     gain: Array
     w_min: Array
     w_max: Array
-    rotors: bool = _static(False)
+    rotors: bool = static_field(False)
 
     def __call__(self, memory: Any, t: Array, state: State) -> Array:
         c = _astype(self, state.pos.dtype)

@@ -3,20 +3,18 @@ then roll and pitch, thrust last when the rotors saturate."""
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 
-from jaxquad.control.common import _matvec, _pytree, _Replace
+from jaxquad._pytree import pytree_dataclass
+from jaxquad.control.common import _matvec, _Replace
 from jaxquad.multirotor.params import Params
 from jaxquad.multirotor.rotors import allocation_matrix
 
 Array = jax.Array
 
 
-@_pytree
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class Mixer(_Replace):
     """Control allocation: collective thrust and body torque -> rotor speeds.
 

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
-from jaxquad.control.common import _astype, _flat, _pytree, _Replace
+from jaxquad._pytree import pytree_dataclass
+from jaxquad.control.common import _astype, _flat, _Replace
 from jaxquad.control.gains import _LAG_SPEEDUP, _attitude_design, _position_design, _reference
 from jaxquad.control.mixer import Mixer, _safe_sqrt, make_mixer
 from jaxquad.multirotor.params import Params
@@ -22,8 +22,7 @@ from jaxquad.multirotor.state import matvec as _matvec3
 Array = jax.Array
 
 
-@_pytree
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class PDHover(Policy, _Replace):
     """Altitude and attitude PD of the teaching notes (Luukkonen 2011, section 4).
 

@@ -8,13 +8,13 @@ matches an adaptive solver integrated piece by piece to the integrator's full or
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
 
+from jaxquad._pytree import pytree_dataclass, static_field
 from jaxquad.multirotor.params import Params
 from jaxquad.multirotor.policy import Policy
 from jaxquad.multirotor.rotors import hover_speed
@@ -24,7 +24,7 @@ __all__ = ["PiecewisePolicy", "seed004_scenario", "scenario", "SCENARIOS"]
 Array = jax.Array
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class PiecewisePolicy(Policy):
     """Open-loop rotor commands made of smooth pieces separated by jumps.
 
@@ -36,9 +36,7 @@ class PiecewisePolicy(Policy):
 
     breaks: Array
     hover: Array
-    pieces: tuple[Callable[[Array, Array], Array], ...] = dataclasses.field(
-        metadata={"static": True}
-    )
+    pieces: tuple[Callable[[Array, Array], Array], ...] = static_field()
 
     def init(self, state0, t0):
         return jnp.zeros((), jnp.int32)
@@ -57,11 +55,6 @@ class PiecewisePolicy(Policy):
         t = jnp.asarray(t)
         index = jnp.sum(t >= self.breaks.astype(t.dtype)).astype(jnp.int32)
         return self(index, t, None)
-
-
-jax.tree_util.register_dataclass(
-    PiecewisePolicy, data_fields=["breaks", "hover"], meta_fields=["pieces"]
-)
 
 
 def _seed_climb(t: Array, hover: Array) -> Array:

@@ -3,12 +3,12 @@ of Lee, Leok & McClamroch (2010), with feed-forward from the reference's flat ou
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
+from jaxquad._pytree import pytree_dataclass
 from jaxquad.control.common import (
     _astype,
     _at_rest,
@@ -16,7 +16,6 @@ from jaxquad.control.common import (
     _dot3,
     _e_z,
     _flat,
-    _pytree,
     _Replace,
     _safe_norm,
     _tmatmul,
@@ -98,8 +97,7 @@ class _Tracking(Policy, _Replace):
         return p.mass * (ref.acc + feedback + p.gravity * _e_z(norm.dtype))
 
 
-@_pytree
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class Cascaded(_Tracking):
     """Cascaded position controller: position PID -> acceleration -> attitude -> attitude PD.
 
@@ -144,8 +142,7 @@ class Cascaded(_Tracking):
         return c.mixer(thrust, torque, state.rotor_speed)
 
 
-@_pytree
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class SE3(_Tracking):
     """Geometric tracking on SE(3) (Lee, Leok & McClamroch 2010), rewritten for world z up.
 

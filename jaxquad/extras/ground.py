@@ -89,6 +89,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad._pytree import pytree_dataclass
 from jaxquad.errors import UserError
 
 __all__ = [
@@ -124,7 +125,7 @@ Array = jax.Array
 _CAR_FIELDS = ("mass", "yaw_inertia", "wheelbase", "cg_to_rear", "wheel_radius", "wheel_inertia")
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class CarParams:
     """Physical constants of a single-track car. SI units.
 
@@ -153,7 +154,7 @@ class CarParams:
         return dataclasses.replace(self, **changes)
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class CarState:
     """State of one car (leaves may carry leading batch or time axes).
 
@@ -174,7 +175,7 @@ class CarState:
         return dataclasses.replace(self, **changes)
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class CarCommand:
     """The driver's input, held over a step (leaves may carry leading axes).
 
@@ -187,7 +188,7 @@ class CarCommand:
     steer_rate: Array
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class CarForces:
     """Ground forces and motor torque that a motion needs (leaves may carry leading axes).
 
@@ -204,7 +205,7 @@ class CarForces:
     motor_torque: Array
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class CarTrajectory:
     """A simulated run: T+1 samples.
 
@@ -218,17 +219,6 @@ class CarTrajectory:
     t: Array
     state: CarState
     forces: CarForces
-
-
-for _cls, _fields in (
-    (CarParams, list(_CAR_FIELDS)),
-    (CarState, ["x", "y", "yaw", "speed", "steer"]),
-    (CarCommand, ["accel", "steer_rate"]),
-    (CarForces, ["traction", "front", "rear", "motor_torque"]),
-    (CarTrajectory, ["t", "state", "forces"]),
-):
-    jax.tree_util.register_dataclass(_cls, data_fields=_fields, meta_fields=[])
-del _cls, _fields
 
 
 # --------------------------------------------------------------------------- construction

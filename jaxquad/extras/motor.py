@@ -28,6 +28,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from jaxquad._pytree import pytree_dataclass
 from jaxquad.errors import UserError
 from jaxquad.multirotor.params import Params
 from jaxquad.multirotor.rotors import hover_speed
@@ -57,7 +58,7 @@ Array = jax.Array
 RPM_PER_VOLT = 2.0 * math.pi / 60.0
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class BrushlessMotor:
     """A brushless DC motor. SI units.
 
@@ -80,7 +81,7 @@ class BrushlessMotor:
         return dataclasses.replace(self, **changes)
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class Battery:
     """A battery at constant voltage.
 
@@ -94,12 +95,6 @@ class Battery:
 
     def replace(self, **changes: Any) -> Battery:
         return dataclasses.replace(self, **changes)
-
-
-jax.tree_util.register_dataclass(
-    BrushlessMotor, data_fields=["kv", "resistance", "no_load_current"], meta_fields=[]
-)
-jax.tree_util.register_dataclass(Battery, data_fields=["capacity", "voltage"], meta_fields=[])
 
 
 def _checked(name: str, value: Any, *, positive: bool) -> float:

@@ -29,10 +29,10 @@ Every function takes scalars or arrays (they broadcast) and is differentiable wi
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
+
+from jaxquad._pytree import pytree_dataclass
 
 __all__ = [
     "RHO",
@@ -140,7 +140,7 @@ def hover_speed_fraction(thrust_ratio: Array | float) -> Array:
     return 1.0 / jnp.sqrt(jnp.asarray(thrust_ratio))
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class Sizing:
     """Momentum-theory figures of one multirotor (SI; leaves broadcast like the inputs).
 
@@ -169,11 +169,6 @@ class Sizing:
     max_climb_rate: Array
     max_forward_speed: Array
     max_forward_tilt: Array
-
-
-jax.tree_util.register_dataclass(
-    Sizing, data_fields=[f.name for f in dataclasses.fields(Sizing)], meta_fields=[]
-)
 
 
 def size_multirotor(

@@ -4,7 +4,6 @@ unbatched, found by a dependence pass over the policy's jaxpr."""
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -12,6 +11,7 @@ import jax
 import jax.numpy as jnp
 from jax.extend.core import Literal
 
+from jaxquad._pytree import pytree_dataclass, static_field
 from jaxquad.multirotor.policy import Policy
 
 Array = jax.Array
@@ -49,7 +49,7 @@ def depends(fn: Callable[..., Any], args: tuple, on: list[bool]) -> list[bool]:
     return flow(jaxpr, on)
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class BatchLastPolicy(Policy):
     """A per-vehicle policy applied to the component-first batch layout: vmap over the last
     axis of every state leaf and of the memory leaves that differ between vehicles.
@@ -62,7 +62,7 @@ class BatchLastPolicy(Policy):
     """
 
     policy: Policy
-    shared: tuple[bool, ...]
+    shared: tuple[bool, ...] = static_field()
 
     @classmethod
     def of(cls, policy: Policy, state0: Any, t0: Array, dt: Array) -> BatchLastPolicy:
@@ -112,6 +112,3 @@ class BatchLastPolicy(Policy):
             for x, s in zip(flat, self.shared, strict=True)
         ]
         return jax.tree.unflatten(tree, wide)
-
-
-jax.tree_util.register_dataclass(BatchLastPolicy, data_fields=["policy"], meta_fields=["shared"])

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad._pytree import pytree_dataclass, static_field
 from jaxquad.errors import UserError
 
 __all__ = [
@@ -92,7 +93,7 @@ DEFAULTS: dict[str, Any] = {
 }
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class Params:
     """Physical parameters of a multirotor. SI units; body frame FLU.
 
@@ -127,7 +128,7 @@ class Params:
     rotor_speed_min: Array
     rotor_speed_max: Array
     gravity: Array
-    terms: Terms = dataclasses.field(default_factory=Terms, metadata={"static": True})
+    terms: Terms = static_field(default_factory=Terms)
 
     @property
     def num_rotors(self) -> int:
@@ -160,12 +161,6 @@ class Params:
             changes["terms"] = self.terms.replace(**_term_flags(concrete, self.terms))
         return dataclasses.replace(self, **changes)
 
-
-jax.tree_util.register_dataclass(
-    Params,
-    data_fields=list(_LEAF_NDIM),
-    meta_fields=["terms"],
-)
 
 _TERM_OF_FIELD = {
     "drag": "drag",

@@ -18,11 +18,12 @@ A plain function ``f(t, state) -> command`` is a policy with no memory (see `as_
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from typing import Any
 
 import jax
+
+from jaxquad._pytree import pytree_dataclass, static_field
 
 __all__ = ["Policy", "FunctionPolicy", "as_policy"]
 
@@ -45,17 +46,14 @@ class Policy:
         raise NotImplementedError
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class FunctionPolicy(Policy):
     """A memoryless policy from a function ``fn(t, state) -> (R,) command``."""
 
-    fn: Callable[[Array, Any], Array] = dataclasses.field(metadata={"static": True})
+    fn: Callable[[Array, Any], Array] = static_field()
 
     def __call__(self, memory: Any, t: Array, state: Any) -> Array:
         return self.fn(t, state)
-
-
-jax.tree_util.register_dataclass(FunctionPolicy, data_fields=[], meta_fields=["fn"])
 
 
 def as_policy(policy: Policy | Callable[[Array, Any], Array]) -> Policy:

@@ -19,6 +19,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from jaxquad._pytree import pytree_dataclass
 from jaxquad.fast.components import unstack
 
 __all__ = [
@@ -43,7 +44,7 @@ __all__ = [
 Array = jax.Array
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class State:
     """State of one multirotor (leaves may carry leading batch or time axes).
 
@@ -65,7 +66,7 @@ class State:
         return dataclasses.replace(self, **changes)
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class EulerState:
     """The state with ZYX Euler angles instead of a quaternion (Luukkonen 2011's form).
 
@@ -83,12 +84,6 @@ class EulerState:
 
     def replace(self, **changes: Any) -> EulerState:
         return dataclasses.replace(self, **changes)
-
-
-for _cls in (State, EulerState):
-    jax.tree_util.register_dataclass(
-        _cls, data_fields=[f.name for f in dataclasses.fields(_cls)], meta_fields=[]
-    )
 
 
 def cross(a: Array, b: Array) -> Array:

@@ -4,7 +4,6 @@ rotor-speed bound) in its memory as the rollout runs."""
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable
 from typing import Any
@@ -13,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad._pytree import pytree_dataclass
 from jaxquad.control import make_controller, sample_and_hold
 from jaxquad.integrate import batch_rollout, is_finite
 from jaxquad.multirotor.dynamics import hover_state
@@ -26,7 +26,7 @@ from jaxquad.sweep.study import Study, nominal_vehicle
 Array = jax.Array
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class RecorderMemory:
     """Per-vehicle statistics of the flight so far (leaves ()): the inner policy's memory,
     the lowest altitude (m), the lowest cos(tilt), the largest distance from the hover point
@@ -41,19 +41,12 @@ class RecorderMemory:
     unsettled: Array
 
 
-jax.tree_util.register_dataclass(
-    RecorderMemory,
-    data_fields=["inner", "min_z", "min_cos", "max_error", "saturated", "unsettled"],
-    meta_fields=[],
-)
-
-
 def _tilt_cos(quat: Array) -> Array:
     """cos of the angle between z_B and z_W for a unit quaternion (..., 4), scalar last."""
     return 1.0 - 2.0 * (quat[..., 0] ** 2 + quat[..., 1] ** 2)
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class Recorder(Policy):
     """Flies `policy` and records the statistics of `RecorderMemory` once per step, from the
     state at the step's start and the policy's command there.
@@ -106,12 +99,6 @@ class Recorder(Policy):
     def __call__(self, memory: RecorderMemory, t: Array, state: Any) -> Array:
         return self.policy(memory.inner, t, state)
 
-
-jax.tree_util.register_dataclass(
-    Recorder,
-    data_fields=["policy", "reference", "w_low", "w_high", "settle_position", "settle_cos"],
-    meta_fields=[],
-)
 
 _VEHICLE_LEAVES = ("mass", "inertia", "k_thrust", "k_torque", "rotor_positions", "motor_tau")
 _STATE_LEAVES = ("vel", "quat", "omega")

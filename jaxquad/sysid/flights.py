@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad._pytree import pytree_dataclass, static_field
 from jaxquad.integrate import rollout
 from jaxquad.multirotor.dynamics import hover_state
 from jaxquad.multirotor.params import Params
@@ -102,7 +103,7 @@ def add_noise(log: FlightLog, noise: NoiseModel, seed: int = 0) -> FlightLog:
     )
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class SetpointFlyer(Policy):
     """Flies a schedule of position and yaw setpoints with added excitation.
 
@@ -133,7 +134,7 @@ class SetpointFlyer(Policy):
     kick_period: Array
     mixer: Array
     offset: Array
-    hold: int = dataclasses.field(default=1, metadata={"static": True})
+    hold: int = static_field(1)
 
     # Loop gains (1/s^2 and 1/s); the attitude loop is about 9 rad/s, the position loop slow.
     KP_XY, KD_XY, KP_Z, KD_Z = 1.0, 1.6, 4.0, 3.0
@@ -190,21 +191,6 @@ class SetpointFlyer(Policy):
 
     def __call__(self, memory, t, state):
         return memory[0]
-
-
-jax.tree_util.register_dataclass(
-    SetpointFlyer,
-    data_fields=[
-        "params",
-        "setpoints",
-        "setpoint_period",
-        "kicks",
-        "kick_period",
-        "mixer",
-        "offset",
-    ],
-    meta_fields=["hold"],
-)
 
 
 def make_flyer(

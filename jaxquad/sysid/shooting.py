@@ -4,12 +4,11 @@ every measured channel divided by its noise level."""
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad._pytree import pytree_dataclass
 from jaxquad.errors import UserError
 from jaxquad.integrate import step
 from jaxquad.multirotor.params import Params
@@ -26,7 +25,7 @@ from jaxquad.sysid.prepare import _prepare, _Prepared, _segments
 Array = jax.Array
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class Windows:
     """Multiple-shooting windows, stacked on a leading axis W (all JAX arrays).
 
@@ -52,10 +51,6 @@ class Windows:
     quat0: Array
     omega0: Array
 
-
-jax.tree_util.register_dataclass(
-    Windows, data_fields=[f.name for f in dataclasses.fields(Windows)], meta_fields=[]
-)
 
 # Units of the start-state corrections z (12,): position, velocity, attitude, rates.
 _Z_SCALE = np.array([1e-3] * 3 + [1e-2] * 3 + [1e-3] * 3 + [1e-2] * 3)

@@ -33,7 +33,6 @@ and the torques jump there too: a trajectory's torque at t = 0+ is non-zero whil
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 from typing import Any
@@ -41,6 +40,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from jaxquad._pytree import pytree_dataclass, static_field
 from jaxquad.integrate import TABLEAUS
 from jaxquad.multirotor.params import Params, Terms
 from jaxquad.multirotor.policy import Policy
@@ -69,7 +69,7 @@ _DRAG_ITERATIONS = 20
 _GYRO_ITERATIONS = 10
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class InverseDynamics:
     """State and inputs that realise a flat output (one instant; leaves may gain axes).
 
@@ -100,13 +100,6 @@ class InverseDynamics:
     rotor_speed_sq: Array
     clipped: Array
     saturated: Array
-
-
-jax.tree_util.register_dataclass(
-    InverseDynamics,
-    data_fields=[f.name for f in dataclasses.fields(InverseDynamics)],
-    meta_fields=[],
-)
 
 
 def _vee(m: Array) -> Array:
@@ -260,7 +253,7 @@ def _stage_nodes() -> tuple[float, ...]:
     return tuple(sorted({float(c) for tableau in TABLEAUS.values() for c in tableau.c}))
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class FeedforwardPolicy(Policy):
     """The open-loop policy ``f(t, state) = rotor_command(params, trajectory, t)``.
 
@@ -279,9 +272,7 @@ class FeedforwardPolicy(Policy):
 
     params: Params
     trajectory: Trajectory
-    nodes: tuple[float, ...] = dataclasses.field(
-        default_factory=_stage_nodes, metadata={"static": True}
-    )
+    nodes: tuple[float, ...] = static_field(default_factory=_stage_nodes)
 
     def init(self, state0: Any, t0: Array) -> tuple[Array, Array, Array]:
         dtype = jnp.asarray(t0).dtype
@@ -305,11 +296,6 @@ class FeedforwardPolicy(Policy):
         k = jnp.argmin(offset)
         ok = offset[k] <= 1e-6 * dt
         return jnp.where(ok, commands[k], jnp.nan).astype(t.dtype)
-
-
-jax.tree_util.register_dataclass(
-    FeedforwardPolicy, data_fields=["params", "trajectory"], meta_fields=["nodes"]
-)
 
 
 def inverse_dynamics_at(
@@ -346,7 +332,7 @@ _GAUSS_WEIGHTS = (5.0 / 18.0, 8.0 / 18.0, 5.0 / 18.0)
 RULES = ("moments", "mean", "start")
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class FeedforwardTable:
     """A trajectory sampled for open-loop flight with zero-order-hold commands.
 
@@ -367,11 +353,6 @@ class FeedforwardTable:
         have (`inverse.rotor_speed`), not the commands."""
         inv = self.inverse
         return State(self.flat.pos, self.flat.vel, inv.quat, inv.omega, inv.rotor_speed)
-
-
-jax.tree_util.register_dataclass(
-    FeedforwardTable, data_fields=["t", "flat", "inverse", "commands"], meta_fields=[]
-)
 
 
 def feedforward_table(

@@ -24,6 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad._pytree import pytree_dataclass
+
 __all__ = [
     "FlatOutput",
     "Trajectory",
@@ -44,16 +46,7 @@ __all__ = [
 Array = jax.Array
 
 
-def _register(cls: type) -> type:
-    """Register a frozen dataclass as a pytree whose fields are all array leaves."""
-    jax.tree_util.register_dataclass(
-        cls, data_fields=[f.name for f in dataclasses.fields(cls)], meta_fields=[]
-    )
-    return cls
-
-
-@_register
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class FlatOutput:
     """The flat outputs of a multirotor at one instant (leaves may carry leading axes).
 
@@ -177,8 +170,7 @@ def _positive(value: Any, name: str, dtype: Any) -> Array:
     return arr
 
 
-@_register
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class Circle(Trajectory):
     """One counter-clockwise lap (seen from above) of a horizontal circle, rest to rest.
 
@@ -204,8 +196,7 @@ class Circle(Trajectory):
         )
 
 
-@_register
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class Line(Trajectory):
     """A straight line from `start` to `end` ((3,), m), rest to rest:
     position(t) = start + (end - start) s(t / T)."""
@@ -218,8 +209,7 @@ class Line(Trajectory):
         return self.start + (self.end - self.start) * rest_to_rest(t / self.duration)
 
 
-@_register
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class Lemniscate(Trajectory):
     """One figure eight (lemniscate of Bernoulli) at height H, rest to rest.
 
@@ -244,8 +234,7 @@ class Lemniscate(Trajectory):
         )
 
 
-@_register
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class Hover(Trajectory):
     """Rest at `pos` ((3,), m) for `duration` (s)."""
 
@@ -256,8 +245,7 @@ class Hover(Trajectory):
         return self.pos + jnp.zeros_like(t)
 
 
-@_register
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class MinSnap(Trajectory):
     """Piecewise 7th-degree polynomial through waypoints (build it with `min_snap`).
 
