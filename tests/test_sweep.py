@@ -20,9 +20,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import jaxquad as jq
-from jaxquad import sweep
+from jaxquad import _np_quat, sweep
 from jaxquad.cli import main
-from jaxquad.sweep import engine, recorder, sampling
+from jaxquad.sweep import engine, recorder
 
 # A short study that runs in seconds: 1 s of flight at 2 ms steps.
 SMALL = """
@@ -171,7 +171,7 @@ def test_draws_have_the_study_spread_and_a_valid_start():
     # q = q_yaw(yaw0) (x) q_tilt with a horizontal tilt axis: undoing the yaw leaves qz = 0.
     half = np.radians(s["yaw0"]) / 2
     undo = np.stack([0 * half, 0 * half, -np.sin(half), np.cos(half)], -1)
-    tilt_only = sampling._quat_multiply(undo, s["quat"])
+    tilt_only = _np_quat.multiply(undo, s["quat"])
     np.testing.assert_allclose(tilt_only[:, 2], 0.0, atol=1e-6)
     assert np.abs(s["yaw0"]).max() <= 30.0 and abs(s["yaw0"].std() - 30 / math.sqrt(3)) < 0.3
     np.testing.assert_array_equal(s["heading_error0"], np.abs(s["yaw0"]))

@@ -8,6 +8,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from jaxquad import _np_quat
 from jaxquad.errors import UserError
 from jaxquad.sysid.logs import FlightLog
 from jaxquad.sysid.result import FitResult
@@ -17,8 +18,6 @@ Array = jax.Array
 
 def plot_fit(result: FitResult, logs: Sequence[FlightLog], path: str | Path) -> None:
     """Measured against predicted states of the first log, and the loss per iteration."""
-    from jaxquad.sysid.logs import _euler_of
-
     try:
         import matplotlib
 
@@ -34,9 +33,9 @@ def plot_fit(result: FitResult, logs: Sequence[FlightLog], path: str | Path) -> 
         deg = 180.0 / np.pi
         e_pred = np.full_like(pred["pos"], np.nan)
         ok = np.all(np.isfinite(pred["quat"]), axis=1)
-        e_pred[ok] = _euler_of(pred["quat"][ok]) * deg
+        e_pred[ok] = _np_quat.to_euler(pred["quat"][ok]) * deg
         euler = ("roll", "pitch", "yaw")
-        panels.append(("roll, pitch, yaw [deg]", _euler_of(log.quat) * deg, e_pred, euler))
+        panels.append(("roll, pitch, yaw [deg]", _np_quat.to_euler(log.quat) * deg, e_pred, euler))
         panels.append(("velocity [m/s]", log.vel, pred["vel"], ("vx", "vy", "vz")))
     panels.append(("body rates [rad/s]", log.omega, pred["omega"], "pqr"))
     if log.accel is not None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
+from jaxquad import _np_quat
 from jaxquad.sweep.study import _RNG_BLOCK, Study, _nominal_values
 
 Array = jax.Array
@@ -43,15 +44,6 @@ def _draws(study: Study, start: int, stop: int) -> dict[str, np.ndarray]:
         for key, value in (("z", z), ("u", u), ("g", g)):
             parts[key].append(value[lo:hi])
     return {key: np.concatenate(value) for key, value in parts.items()}
-
-
-def _quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of scalar-last quaternions (..., 4)."""
-    va, wa = a[..., :3], a[..., 3:]
-    vb, wb = b[..., :3], b[..., 3:]
-    v = wa * vb + wb * va + np.cross(va, vb)
-    w = wa * wb - np.sum(va * vb, axis=-1, keepdims=True)
-    return np.concatenate([v, w], axis=-1)
 
 
 def sample_vehicles(study: Study, start: int = 0, stop: int | None = None) -> dict[str, np.ndarray]:
@@ -100,7 +92,7 @@ def sample_vehicles(study: Study, start: int = 0, stop: int | None = None) -> di
         [np.cos(axis) * np.sin(half), np.sin(axis) * np.sin(half), 0 * half, np.cos(half)], -1
     )
     q_yaw = np.stack([0 * yaw, 0 * yaw, np.sin(0.5 * yaw), np.cos(0.5 * yaw)], -1)
-    out["quat"] = _quat_multiply(q_yaw, q_tilt)  # R = Rz(yaw) R_tilt: tilt stays `tilt`
+    out["quat"] = _np_quat.multiply(q_yaw, q_tilt)  # R = Rz(yaw) R_tilt: tilt stays `tilt`
     out["omega"] = study.rate * d["g"][:, :3]
     out["vel"] = study.velocity * d["g"][:, 3:]
     out["tilt0"] = np.degrees(tilt)

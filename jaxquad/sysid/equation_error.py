@@ -9,19 +9,12 @@ from collections.abc import Sequence
 import jax
 import numpy as np
 
+from jaxquad import _np_quat
 from jaxquad.errors import UserError
 from jaxquad.multirotor.params import Params
 from jaxquad.sysid.logs import FlightLog
 from jaxquad.sysid.parameters import _INERTIA, _LOG_SPACE, _nominal_scale, fit_names, scalar_value
-from jaxquad.sysid.prepare import (
-    _prepare,
-    _Prepared,
-    _quat_conj,
-    _quat_log,
-    _quat_mul,
-    _rotmat,
-    _segments,
-)
+from jaxquad.sysid.prepare import _prepare, _Prepared, _segments
 
 Array = jax.Array
 
@@ -97,7 +90,7 @@ def _ee_rows(prep: _Prepared, params: Params, bump_length: float):
     n_unknown = len(_EE_NAMES)
     rows, ys, groups = [], [], []
 
-    rot = _rotmat(prep.quat)  # (N, 3, 3) smoothed attitude
+    rot = _np_quat.to_matrix(prep.quat)  # (N, 3, 3) smoothed attitude
     v_body = np.einsum("nji,nj->ni", rot, prep.vel)  # R^T v
     w2 = w * w
     # Air velocity at each rotor and the per-rotor drag regressors (body frame).
@@ -120,7 +113,8 @@ def _ee_rows(prep: _Prepared, params: Params, bump_length: float):
     else:
         omega_nodes = None
         q = prep.raw_quat
-        omega_mid = _quat_log(_quat_mul(_quat_conj(q[:-1]), q[1:]))  # increments (N-1, 3)
+        increments = _np_quat.multiply(_np_quat.conjugate(q[:-1]), q[1:])
+        omega_mid = _np_quat.log(increments)  # (N-1, 3)
 
     for a, b in _segments(t):
         ts = t[a:b]

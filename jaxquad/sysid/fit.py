@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad import _np_quat
 from jaxquad.errors import UserError
 from jaxquad.multirotor.params import Params
 from jaxquad.sysid.equation_error import _equation_error
@@ -24,7 +25,7 @@ from jaxquad.sysid.parameters import (
     scalar_value,
     with_scalars,
 )
-from jaxquad.sysid.prepare import _prepare, _quat_exp, _quat_mul
+from jaxquad.sysid.prepare import _prepare
 from jaxquad.sysid.result import FitResult
 from jaxquad.sysid.shooting import _window_spans, make_windows
 from jaxquad.sysid.solver import _adam, _Coords, _covariance, _levenberg_marquardt, _Problem
@@ -355,7 +356,7 @@ def _predictions(problem, lin, spans, preps) -> list[dict[str, np.ndarray]]:
     safe = np.where(weight > 0, weight, 1.0)
     delta = np.where(weight > 0, lin.res / safe, np.nan)
     meas = {k: np.asarray(getattr(win, k), np.float64) for k in ("pos", "vel", "omega", "accel")}
-    pred_q = _quat_mul(np.asarray(win.quat, np.float64), _quat_exp(delta[..., 3:6]))
+    pred_q = _np_quat.multiply(np.asarray(win.quat, np.float64), _np_quat.exp(delta[..., 3:6]))
     channels = {
         "pos": meas["pos"] + delta[..., 0:3],
         "quat": pred_q,

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad import _np_quat
 from jaxquad._pytree import pytree_dataclass, static_field
 from jaxquad.integrate import rollout
 from jaxquad.multirotor.dynamics import hover_state
@@ -65,20 +66,6 @@ def _fields(obj):
     return dataclasses.fields(obj)
 
 
-def _quat_mul_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    av, aw = a[..., :3], a[..., 3:]
-    bv, bw = b[..., :3], b[..., 3:]
-    vec = aw * bv + bw * av + np.cross(av, bv)
-    return np.concatenate([vec, aw * bw - np.sum(av * bv, axis=-1, keepdims=True)], axis=-1)
-
-
-def _quat_exp_np(rotvec: np.ndarray) -> np.ndarray:
-    angle = np.linalg.norm(rotvec, axis=-1, keepdims=True)
-    half = 0.5 * angle
-    scale = np.where(angle > 1e-12, np.sin(half) / np.where(angle > 1e-12, angle, 1.0), 0.5)
-    return np.concatenate([rotvec * scale, np.cos(half)], axis=-1)
-
-
 def add_noise(log: FlightLog, noise: NoiseModel, seed: int = 0) -> FlightLog:
     """A copy of `log` with independent Gaussian noise on every measured channel."""
     rng = np.random.default_rng(seed)
@@ -90,7 +77,7 @@ def add_noise(log: FlightLog, noise: NoiseModel, seed: int = 0) -> FlightLog:
     quat = None
     if log.quat is not None:
         delta = noise.attitude * rng.standard_normal((n, 3))
-        quat = _quat_mul_np(log.quat, _quat_exp_np(delta))
+        quat = _np_quat.multiply(log.quat, _np_quat.exp(delta))
         quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
     w = np.abs(noisy(log.rotor_speed, noise.rotor_speed))
     return log.replace(

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxquad import _np_quat
 from jaxquad.errors import UserError
 from jaxquad.io import read_csv_table_lines
 
@@ -125,29 +126,6 @@ def log_columns(log: FlightLog) -> list[str]:
     return cols
 
 
-def _euler_of(quat: np.ndarray) -> np.ndarray:
-    """(N, 3) ZYX roll, pitch, yaw of (N, 4) scalar-last unit quaternions."""
-    x, y, z, w = quat.T
-    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2 * (w * y - x * z), -1.0, 1.0))
-    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return np.column_stack([roll, pitch, yaw])
-
-
-def _quat_of_euler(euler: np.ndarray) -> np.ndarray:
-    """(N, 4) scalar-last quaternions of (N, 3) ZYX roll, pitch, yaw."""
-    cr, cp, cy = np.cos(0.5 * euler).T
-    sr, sp, sy = np.sin(0.5 * euler).T
-    return np.column_stack(
-        [
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-            cr * cp * cy + sr * sp * sy,
-        ]
-    )
-
-
 def _log_table(log: FlightLog) -> tuple[list[str], np.ndarray]:
     parts = [np.asarray(log.t, np.float64)[:, None]]
     if log.pos is not None:
@@ -160,7 +138,7 @@ def _log_table(log: FlightLog) -> tuple[list[str], np.ndarray]:
         parts.append(log.omega)
     parts.append(log.rotor_speed)
     if log.quat is not None:
-        parts.append(_euler_of(np.asarray(log.quat, np.float64)))
+        parts.append(_np_quat.to_euler(np.asarray(log.quat, np.float64)))
     if log.accel is not None:
         parts.append(log.accel)
     table = np.column_stack([np.asarray(p, np.float64) for p in parts])
@@ -367,7 +345,7 @@ def read_log(
             )
         quat = quat / norm[:, None]
     elif euler_cols is not None:
-        quat = _quat_of_euler(take(euler_cols))
+        quat = _np_quat.from_euler(take(euler_cols))
     return FlightLog(
         t=t,
         rotor_speed=w,

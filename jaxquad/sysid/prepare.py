@@ -8,6 +8,7 @@ import dataclasses
 import jax
 import numpy as np
 
+from jaxquad import _np_quat
 from jaxquad.sysid.logs import FlightLog
 
 Array = jax.Array
@@ -18,45 +19,6 @@ Array = jax.Array
 CHANNELS = ("position", "attitude", "velocity", "rates", "accel")
 # Noise floors (a noise-free log still gets finite weights), SI units.
 _NOISE_FLOOR = {"position": 1e-6, "attitude": 1e-6, "velocity": 1e-5, "rates": 1e-5, "accel": 1e-4}
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    av, aw = a[..., :3], a[..., 3:]
-    bv, bw = b[..., :3], b[..., 3:]
-    vec = aw * bv + bw * av + np.cross(av, bv)
-    return np.concatenate([vec, aw * bw - np.sum(av * bv, axis=-1, keepdims=True)], axis=-1)
-
-
-def _quat_conj(q: np.ndarray) -> np.ndarray:
-    return np.concatenate([-q[..., :3], q[..., 3:]], axis=-1)
-
-
-def _quat_log(q: np.ndarray) -> np.ndarray:
-    """Rotation vectors of unit quaternions (the shorter way round)."""
-    q = np.where(q[..., 3:] < 0, -q, q)
-    v = q[..., :3]
-    s = np.linalg.norm(v, axis=-1, keepdims=True)
-    angle = 2.0 * np.arctan2(s, q[..., 3:])
-    scale = np.where(s > 1e-12, angle / np.where(s > 1e-12, s, 1.0), 2.0)
-    return v * scale
-
-
-def _quat_exp(rotvec: np.ndarray) -> np.ndarray:
-    angle = np.linalg.norm(rotvec, axis=-1, keepdims=True)
-    scale = np.where(angle > 1e-12, np.sin(0.5 * angle) / np.where(angle > 1e-12, angle, 1), 0.5)
-    return np.concatenate([rotvec * scale, np.cos(0.5 * angle)], axis=-1)
-
-
-def _rotmat(q: np.ndarray) -> np.ndarray:
-    x, y, z, w = np.moveaxis(q, -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
 
 
 def _local_fit(t: np.ndarray, y: np.ndarray, half: int, order: int):
@@ -129,7 +91,8 @@ def _prepare(log: FlightLog, timing: str) -> _Prepared:
         m = min(2 * half + 1, n)
         start = np.clip(np.arange(n) - half, 0, n - m)
         idx = start[:, None] + np.arange(m)
-        rel = _quat_log(_quat_mul(_quat_conj(q)[:, None, :], q[idx]))  # (N, M, 3)
+        relative = _np_quat.multiply(_np_quat.conjugate(q)[:, None, :], q[idx])
+        rel = _np_quat.log(relative)  # (N, M, 3)
         # Fit each sample's neighbourhood in its own tangent space (local rotation vectors).
         tau = t[idx] - t[:, None]
         hh = max(float(np.max(np.abs(tau))), 1e-12)
@@ -137,7 +100,7 @@ def _prepare(log: FlightLog, timing: str) -> _Prepared:
         ginv = np.linalg.inv(np.einsum("nmd,nme->nde", v, v))
         coef = np.einsum("nde,nme,nmc->ndc", ginv, v, rel)
         sigma["attitude"] = _noise(-coef[:, 0], ginv[:, 0, 0])
-        quat = _quat_mul(q, _quat_exp(coef[:, 0]))
+        quat = _np_quat.multiply(q, _np_quat.exp(coef[:, 0]))
         omega = coef[:, 1] / hh
         if log.vel is not None:
             v_val, _, lev = _local_fit(t, log.vel, half, 2)
