@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 import os
 import tempfile
@@ -20,6 +19,7 @@ import jax
 import numpy as np
 
 from jaxquad.errors import UserError
+from jaxquad.multirotor.params import parse_json
 from jaxquad.multirotor.state import State, quat_to_euler
 
 __all__ = [
@@ -222,10 +222,7 @@ def read_init(path: str | Path, num_rotors: int) -> dict[str, np.ndarray]:
         raise UserError(f"{name}: no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise UserError(f"{name}: cannot read ({exc})") from None
-    try:
-        values = json.loads(text, object_pairs_hook=_no_duplicates(name))
-    except json.JSONDecodeError as exc:
-        raise UserError(f"{name}: line {exc.lineno}: invalid JSON: {exc.msg}") from None
+    values = parse_json(text, name)
     if not isinstance(values, dict):
         raise UserError(
             f"{name}: expected a JSON object with keys pos, vel, quat, omega, rotor_speed"
@@ -248,20 +245,6 @@ def read_init(path: str | Path, num_rotors: int) -> dict[str, np.ndarray]:
     if "rotor_speed" in out and np.any(out["rotor_speed"] < 0):
         raise UserError(f"{name}: key 'rotor_speed': rotor speeds must be non-negative")
     return out
-
-
-def _no_duplicates(name: str) -> Any:
-    """A `json.loads` object hook that refuses a key given twice in one object."""
-
-    def hook(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for key, value in pairs:
-            if key in out:
-                raise UserError(f"{name}: key '{key}': given twice")
-            out[key] = value
-        return out
-
-    return hook
 
 
 def _vector(value: Any, length: int, where: str) -> np.ndarray:

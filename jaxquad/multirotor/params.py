@@ -373,10 +373,7 @@ def read_params_file(path: str | Path) -> dict[str, Any]:
         except tomllib.TOMLDecodeError as exc:
             raise UserError(f"{name}: invalid TOML: {exc}") from None
     if suffix == ".json":
-        try:
-            return json.loads(text, object_pairs_hook=_no_duplicate_keys(name))
-        except json.JSONDecodeError as exc:
-            raise UserError(f"{name}: line {exc.lineno}: invalid JSON: {exc.msg}") from None
+        return parse_json(text, name)
     raise UserError(f"{name}: parameter file must end in .toml or .json")
 
 
@@ -388,6 +385,15 @@ def read_text(path: Path, kind: str) -> str:
         raise UserError(f"{path}: no such {kind}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise UserError(f"{path}: cannot read {kind} ({exc})") from None
+
+
+def parse_json(text: str, name: str) -> Any:
+    """JSON text as read; `UserError` naming `name` (and the line) for a syntax error or a key
+    given twice in one object (as TOML refuses)."""
+    try:
+        return json.loads(text, object_pairs_hook=_no_duplicate_keys(name))
+    except json.JSONDecodeError as exc:
+        raise UserError(f"{name}: line {exc.lineno}: invalid JSON: {exc.msg}") from None
 
 
 def _no_duplicate_keys(name: str) -> Any:
