@@ -10,6 +10,7 @@ from jaxquad._pytree import pytree_dataclass
 from jaxquad.control.common import _matvec, _Replace
 from jaxquad.multirotor.params import Params
 from jaxquad.multirotor.rotors import allocation_matrix
+from jaxquad.multirotor.state import _safe_sqrt
 
 Array = jax.Array
 
@@ -77,11 +78,6 @@ class Mixer(_Replace):
             return w
         command = w + self.lead * (w - rotor_speed.astype(w.dtype))
         return jnp.clip(command, _safe_sqrt(lo), jnp.sqrt(hi))
-
-
-def _safe_sqrt(x: Array) -> Array:
-    ok = x > 0
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 1.0)), 0.0)
 
 
 def _ratio(num: Array, den: Array, default: float) -> Array:

@@ -120,7 +120,7 @@ def rmatvec(m: Array, v: Array) -> Array:
 
 
 def _safe_sqrt(x: Array) -> Array:
-    """sqrt with a finite (zero) gradient at 0."""
+    """sqrt of max(x, 0), with a zero (not infinite) derivative where x <= 0."""
     positive = x > 0
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
 

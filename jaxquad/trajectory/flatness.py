@@ -45,7 +45,7 @@ from jaxquad.integrate import TABLEAUS
 from jaxquad.multirotor.params import Params, Terms
 from jaxquad.multirotor.policy import Policy
 from jaxquad.multirotor.rotors import allocation_matrix, body_wrench
-from jaxquad.multirotor.state import State, matrix_to_euler, matrix_to_quat
+from jaxquad.multirotor.state import State, _safe_sqrt, matrix_to_euler, matrix_to_quat
 from jaxquad.trajectory.polynomial import FlatOutput, Trajectory, derivatives
 
 __all__ = [
@@ -105,12 +105,6 @@ class InverseDynamics:
 def _vee(m: Array) -> Array:
     """(3,) vector of the skew-symmetric part of a (3, 3) matrix."""
     return 0.5 * jnp.stack([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]])
-
-
-def _safe_sqrt(x: Array) -> Array:
-    """sqrt of max(x, 0), with a zero (not infinite) derivative where x <= 0."""
-    positive = x > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
 
 
 def _safe_norm(v: Array) -> Array:
