@@ -12,7 +12,7 @@ import numpy as np
 from jaxquad import _xla_flags
 from jaxquad.fast.derivative import differentiated_by_split, per_rotor, widen
 from jaxquad.fast.dynamics import pack, packable, packed_step, plain_step, unpack
-from jaxquad.integrate.rk import tableau
+from jaxquad.integrate.rk import _same, tableau
 from jaxquad.multirotor.dynamics import (
     inverse_inertia,
 )
@@ -76,7 +76,7 @@ def scan_rollout(
             per_stage = policy is not None  # an array command is the same at every stage
             return packed_step(params, inv_inertia, state, like, fn, t, dt, method_, per_stage)
     else:
-        to_carry = from_carry = lambda x: x
+        to_carry = from_carry = _same
 
         def advance(params, inv_inertia, state, fn, t, dt):
             return plain_step(params, inv_inertia, state, fn, t, dt, method_)

@@ -42,6 +42,7 @@ def tableau(method: str) -> Tableau:
 
 
 def _same(x: Any) -> Any:
+    """The identity (a stage hook that leaves the values as they are)."""
     return x
 
 
