@@ -12,6 +12,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from jaxquad._progress import Progress
 from jaxquad.errors import UserError
 from jaxquad.multirotor.params import params_to_dict, write_params_toml
 from jaxquad.plots.fit import plot_fit
@@ -23,22 +24,13 @@ from jaxquad.sysid.result import write_fit_json
 Array = jax.Array
 
 
-class _Progress:
+class _Progress(Progress):
     """Progress on stderr: a tqdm bar on a terminal when tqdm is installed, else one line per
     stage."""
 
     def __init__(self, total: int, enabled: bool):
-        self.enabled = enabled
-        self.bar = None
+        super().__init__(total, enabled, terminal_only=True, desc="identify", leave=False)
         self.stage = None
-        if not enabled:
-            return
-        try:
-            from tqdm import tqdm
-        except ImportError:
-            tqdm = None
-        if tqdm is not None and sys.stderr.isatty():
-            self.bar = tqdm(total=total, file=sys.stderr, desc="identify", leave=False)
 
     def __call__(self, stage: str, i: int, n: int, loss: float) -> None:
         if not self.enabled:
@@ -52,11 +44,7 @@ class _Progress:
             return
         if stage != self.stage or i == n:
             self.stage = stage
-            print(f"jaxquad identify: {stage} {i}/{n} loss {loss:.6g}", file=sys.stderr)
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
+            self.line(f"jaxquad identify: {stage} {i}/{n} loss {loss:.6g}")
 
 
 def add_identify_parser(sub: Any) -> None:

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -14,6 +13,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from jaxquad._progress import Progress
 from jaxquad.errors import UserError
 from jaxquad.io import _atomic_write
 from jaxquad.plots.sweep import plot_sweep
@@ -65,35 +65,24 @@ def _read_chunk(
     return arrays
 
 
-class _Progress:
+class _Progress(Progress):
     """A tqdm bar over vehicles when tqdm is installed; else one line per chunk."""
 
     def __init__(self, total: int, enabled: bool, chunks: int):
-        self.enabled, self.chunks, self.bar = enabled, chunks, None
-        if enabled and total:
-            try:
-                from tqdm import tqdm
-            except ImportError:
-                return
-            self.bar = tqdm(
-                total=total, unit="vehicle", desc="sweep", file=sys.stderr, smoothing=0.1
-            )
+        # As before: the sweep shows its bar on a redirected stderr too (identify does not).
+        super().__init__(
+            total, enabled, terminal_only=False, unit="vehicle", desc="sweep", smoothing=0.1
+        )
+        self.chunks = chunks
 
     def vehicles(self, count: int) -> None:
         if self.bar is not None:
             self.bar.update(count)
 
     def chunk(self, k: int, start: int, stop: int) -> None:
-        if self.enabled and self.bar is None:
-            print(
-                f"jaxquad sweep: chunk {k + 1}/{self.chunks} (vehicles {start}-{stop - 1}) written",
-                file=sys.stderr,
-                flush=True,
-            )
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
+        self.line(
+            f"jaxquad sweep: chunk {k + 1}/{self.chunks} (vehicles {start}-{stop - 1}) written"
+        )
 
 
 def run_sweep(
