@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad._pytree import pytree_dataclass, static_field
 from jaxquad.errors import UserError
 
 __all__ = [
@@ -92,7 +93,7 @@ DEFAULTS: dict[str, Any] = {
 }
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class Params:
     """Physical parameters of a multirotor. SI units; body frame FLU.
 
@@ -127,7 +128,7 @@ class Params:
     rotor_speed_min: Array
     rotor_speed_max: Array
     gravity: Array
-    terms: Terms = dataclasses.field(default_factory=Terms, metadata={"static": True})
+    terms: Terms = static_field(default_factory=Terms)
 
     @property
     def num_rotors(self) -> int:
@@ -160,12 +161,6 @@ class Params:
             changes["terms"] = self.terms.replace(**_term_flags(concrete, self.terms))
         return dataclasses.replace(self, **changes)
 
-
-jax.tree_util.register_dataclass(
-    Params,
-    data_fields=list(_LEAF_NDIM),
-    meta_fields=["terms"],
-)
 
 _TERM_OF_FIELD = {
     "drag": "drag",
@@ -378,10 +373,7 @@ def read_params_file(path: str | Path) -> dict[str, Any]:
         except tomllib.TOMLDecodeError as exc:
             raise UserError(f"{name}: invalid TOML: {exc}") from None
     if suffix == ".json":
-        try:
-            return json.loads(text, object_pairs_hook=_no_duplicate_keys(name))
-        except json.JSONDecodeError as exc:
-            raise UserError(f"{name}: line {exc.lineno}: invalid JSON: {exc.msg}") from None
+        return parse_json(text, name)
     raise UserError(f"{name}: parameter file must end in .toml or .json")
 
 
@@ -393,6 +385,15 @@ def read_text(path: Path, kind: str) -> str:
         raise UserError(f"{path}: no such {kind}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise UserError(f"{path}: cannot read {kind} ({exc})") from None
+
+
+def parse_json(text: str, name: str) -> Any:
+    """JSON text as read; `UserError` naming `name` (and the line) for a syntax error or a key
+    given twice in one object (as TOML refuses)."""
+    try:
+        return json.loads(text, object_pairs_hook=_no_duplicate_keys(name))
+    except json.JSONDecodeError as exc:
+        raise UserError(f"{name}: line {exc.lineno}: invalid JSON: {exc.msg}") from None
 
 
 def _no_duplicate_keys(name: str) -> Any:
