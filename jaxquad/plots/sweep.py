@@ -4,15 +4,12 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import jax
 import numpy as np
 
-from jaxquad.sweep.engine import trace_times
-from jaxquad.sweep.study import _FAN, METRICS, Study
-
-Array = jax.Array
+if TYPE_CHECKING:
+    from jaxquad.sweep.study import Study
 
 
 def plot_sweep(
@@ -21,6 +18,8 @@ def plot_sweep(
     """Histograms of the metrics, a fan chart of altitude against time, and each metric
     against its driver; PNGs in `out`. Returns the paths written."""
     from jaxquad.plots import _pyplot
+    from jaxquad.sweep.engine import trace_times  # here: jaxquad.sweep imports this module
+    from jaxquad.sweep.study import _FAN, METRICS
 
     plt = _pyplot()
     written = []
