@@ -127,7 +127,7 @@ from jaxquad.extras.ground import (  # noqa: E402
     car_forces,
     car_state,
     example_car,
-    lecture_car,
+    lecture_car,  # noqa: E402, F401  (the former name, kept working)
     make_car,
     simulate_car,
 )
@@ -159,7 +159,6 @@ __all__ += [
     "ground",
     "hover_electrical_power",
     "example_car",
-    "lecture_car",
     "make_battery",
     "make_car",
     "make_motor",
