@@ -93,7 +93,7 @@ def differentiated_by_split(
     fn: Callable[..., Any], derivative: Callable[..., Any] | None = None
 ) -> Callable[..., Any]:
     """fn, whose derivatives are those of `derivative` (default: fn itself; the same values)
-    traced within `jaxquad._components.split_components`: the forward code that runs fastest and
+    traced within `jaxquad.fast.components.split_components`: the forward code that runs fastest and
     derivative code that transposes to few, large kernels."""
     derivative = fn if derivative is None else derivative
 

@@ -1,6 +1,6 @@
 """Fixed-step integration: explicit Runge-Kutta steps and rollouts over `lax.scan`.
 
-An integrator is a Butcher tableau; one stepper serves them all (`jaxquad._rk`). After each
+An integrator is a Butcher tableau; one stepper serves them all (`jaxquad.integrate.rk`). After each
 step the quaternion is renormalised and, for instant rotors, the rotor speeds are set to the
 saturated command that acted at the end of the step. The rollouts run the plain physics
 through the fast layer (`jaxquad.fast`): the same values as ``jax.vmap`` of a plain scan.

@@ -93,7 +93,7 @@ def cross(a: Array, b: Array) -> Array:
 
 
 def column(m: Array, j: int) -> Array:
-    """m[:, j] of m (3, 3, ...), taken apart row by row (see `jaxquad._components`)."""
+    """m[:, j] of m (3, 3, ...), taken apart row by row (see `jaxquad.fast.components`)."""
     return jnp.stack([unstack(row)[j] for row in unstack(m)])
 
 
