@@ -6,8 +6,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +13,7 @@ import jax
 import numpy as np
 
 from jaxquad.errors import UserError
+from jaxquad.io import _atomic_write
 from jaxquad.multirotor.params import Params, params_to_dict
 
 Array = jax.Array
@@ -108,11 +107,7 @@ def write_fit_json(result: FitResult, path: str | Path) -> None:
     path = Path(path)
     text = json.dumps(_finite(result.to_dict()), indent=2) + "\n"
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
+        _atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
     except OSError as exc:
         raise UserError(f"--out {path}: cannot write ({exc.strerror or exc})") from None
 
