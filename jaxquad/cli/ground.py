@@ -221,6 +221,10 @@ def _cmd_ground(args: argparse.Namespace) -> int:
         raise UserError(f"--out {args.out}: output must end in .csv")
     if args.plot is not None and args.plot.suffix.lower() != ".png":
         raise UserError(f"--plot {args.plot}: plot file must end in .png")
+    if args.plot is not None:
+        from jaxquad.plots import require_matplotlib
+
+        require_matplotlib("--plot")
     values = _car_values(args)
     steer, radius = _steer(args, values["wheelbase"])
     speed, accel, until, duration = _speed_profile(args, radius)

@@ -133,6 +133,10 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         raise UserError(f"--params-out {args.params_out}: must end in .toml or .json")
     if args.plot is not None and args.plot.suffix.lower() != ".png":
         raise UserError(f"--plot {args.plot}: plot file must end in .png")
+    if args.plot is not None:
+        from jaxquad.plots import require_matplotlib
+
+        require_matplotlib("--plot")
     names = fit_names(args.fit)
     jax.config.update("jax_enable_x64", True)
     from jaxquad.multirotor.params import PRESETS, load_params, preset

@@ -80,6 +80,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         raise UserError(f"--out {args.out}: output must end in .csv or .npz")
     if args.plot is not None and args.plot.suffix.lower() != ".png":
         raise UserError(f"--plot {args.plot}: plot file must end in .png")
+    if args.plot is not None:
+        from jaxquad.plots import require_matplotlib
+
+        require_matplotlib("--plot")
     steps = whole_steps(args.duration, args.dt)
     if args.controller is None:
         for name in _CLOSED_LOOP_OPTIONS:

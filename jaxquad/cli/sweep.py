@@ -162,6 +162,10 @@ def _cpu_devices(args: argparse.Namespace) -> None:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
+    if not args.no_plots:
+        from jaxquad.plots import require_matplotlib
+
+        require_matplotlib("the sweep's plots (--no-plots skips them)")
     _cpu_devices(args)  # jaxquad.XLA_FLAGS are already arranged by `import jaxquad`
     _initialize_distributed(args)
     import jax

@@ -8,7 +8,7 @@ import numpy as np
 
 from jaxquad.errors import UserError
 
-__all__ = ["plot_trajectory"]
+__all__ = ["plot_trajectory", "require_matplotlib"]
 
 
 class _Figures:
@@ -30,11 +30,17 @@ class _Figures:
         """Nothing to release: the figure belongs to no pyplot figure manager."""
 
 
-def _pyplot() -> _Figures:
+def require_matplotlib(what: str) -> None:
+    """Refuse now, before any work, when matplotlib (the `plot` extra) is missing: `what`
+    names the option that needs it."""
+    _pyplot(what)
+
+
+def _pyplot(what: str = "--plot") -> _Figures:
     try:
         from matplotlib.figure import Figure
     except ImportError:
-        raise UserError("--plot needs matplotlib: pip install 'jaxquad[plot]'") from None
+        raise UserError(f"{what} needs matplotlib: pip install 'jaxquad[plot]'") from None
     return _Figures(Figure)
 
 

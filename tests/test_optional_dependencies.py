@@ -1,0 +1,52 @@
+"""A command that needs an optional dependency says so, naming the extra that installs it,
+before it does any work, in one line."""
+
+from __future__ import annotations
+
+import sys
+
+import pytest
+
+from helpers import run
+
+
+@pytest.fixture
+def no_matplotlib(monkeypatch):
+    # None in sys.modules makes `import matplotlib...` raise ImportError.
+    for name in ("matplotlib", "matplotlib.figure", "matplotlib.pyplot"):
+        monkeypatch.setitem(sys.modules, name, None)
+
+
+def test_sweep_without_matplotlib_is_refused_before_it_runs(tmp_path, no_matplotlib):
+    out = tmp_path / "sweep"
+    rc, stdout, err = run(["sweep", "--n", 8, "--duration", 0.1, "--out", out, "--quiet"])
+    assert rc == 2 and stdout == ""
+    assert len(err.strip().splitlines()) == 1
+    assert "jaxquad[plot]" in err and "--no-plots" in err
+    assert not out.exists()  # nothing simulated, nothing written
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        [
+            "simulate",
+            "--preset",
+            "seed004",
+            "--scenario",
+            "seed004",
+            "--duration",
+            0.01,
+            "--dt",
+            1e-3,
+        ],
+        ["track", "--preset", "seed004", "--trajectory", "circle", "--duration", 0.5, "--dt", 1e-2],
+        ["ground", "--preset", "example", "--turn-radius", 20, "--speed-kmh", 80],
+    ],
+)
+def test_plot_option_without_matplotlib_is_refused_first(tmp_path, no_matplotlib, argv):
+    out = tmp_path / "out.csv"
+    rc, _, err = run([*argv, "--out", out, "--plot", tmp_path / "out.png"])
+    assert rc == 2, err
+    assert len(err.strip().splitlines()) == 1 and "jaxquad[plot]" in err, err
+    assert not out.exists()
