@@ -8,14 +8,12 @@ flights from several initial states, of a batch of vehicles or with other gains 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import run
 from scipy.linalg import solve_continuous_are
 from scipy.spatial.transform import Rotation
 
@@ -367,84 +365,6 @@ def test_lqr_hover_brings_perturbed_vehicles_back_in_the_full_nonlinear_model():
     tilt, yaw = _tilt_and_yaw(final.quat)
     np.testing.assert_allclose(tilt, 0.0, atol=0.05)
     np.testing.assert_allclose(yaw, np.degrees(0.5), atol=0.05)
-
-
-# --------------------------------------------------------------------------- command line
-
-
-def test_cli_simulate_se3_tracks_the_circle(tmp_path):
-    out = tmp_path / "circle.csv"
-    rc, stdout, err = run(
-        ["simulate", "--controller", "se3", "--trajectory", "circle", "--radius", "2"]
-        + ["--height", "1", "--duration", "6", "--dt", "0.002", "--integrator", "euler"]
-        + ["--out", out]
-    )
-    assert (rc, err) == (0, ""), err
-    assert "position error" in stdout
-    header = out.read_text().splitlines()[0].split(",")
-    table = np.loadtxt(out, delimiter=",", skiprows=1)
-    assert table.shape == (3001, len(header))
-    t, pos = table[:, 0], table[:, 1:4]
-    np.testing.assert_allclose(pos[0], [2.0, 0.0, 1.0], atol=1e-6)
-    reference = jq.circle(2.0, 1.0, 6.0)
-    ref = np.asarray(jax.jit(jax.vmap(lambda tt: reference(tt).pos))(jnp.asarray(t)))
-    assert np.abs(pos - ref).max() < 0.01  # float32, Euler steps
-
-
-def test_cli_simulate_lqr_recovers_a_hexacopter(tmp_path):
-    init = tmp_path / "init.json"
-    init.write_text(json.dumps({"pos": [0.2, 0.0, 1.1], "omega": [1.0, 0.0, 0.0]}))
-    out = tmp_path / "lqr.npz"
-    rc, stdout, err = run(
-        ["simulate", "--preset", "hexacopter", "--controller", "lqr", "--height", "1"]
-        + ["--duration", "3", "--dt", "0.001", "--integrator", "euler", "--init", init]
-        + ["--x64", "--out", out]
-    )
-    assert (rc, err) == (0, ""), err
-    data = np.load(out)
-    final = [float(data[c][-1]) for c in ("x", "y", "z")]
-    np.testing.assert_allclose(final, [0.0, 0.0, 1.0], atol=1e-3)
-
-
-BASE = ["simulate", "--duration", "1", "--dt", "0.01", "--out", "x.csv"]
-
-
-@pytest.mark.parametrize(
-    "argv, names",
-    [
-        (["--controller", "fly"], ["--controller", "fly"]),
-        (["--controller", "se3", "--scenario", "seed004"], ["--scenario", "--controller"]),
-        (["--trajectory", "circle", "--scenario", "seed004"], ["--trajectory"]),
-        (["--rate", "100", "--scenario", "seed004"], ["--rate"]),
-        (["--controller", "se3", "--rate", "0"], ["--rate"]),
-        (["--controller", "se3", "--rate", "300"], ["--rate", "300"]),
-        (["--controller", "se3", "--rate", "1000"], ["--rate", "1000"]),
-        (["--controller", "se3", "--trajectory", "spiral"], ["--trajectory", "spiral"]),
-        (["--controller", "se3", "--trajectory", "circle", "--height", "1"], ["--radius"]),
-        (["--controller", "se3", "--trajectory", "circle", "--radius", "-1"], ["--radius"]),
-        (["--controller", "se3", "--trajectory", "line", "--radius", "1"], ["--radius"]),
-        (["--controller", "se3", "--trajectory", "hover", "--radius", "1"], ["--radius"]),
-        (["--controller", "se3", "--trajectory", "hover", "x.csv"], ["--trajectory", "hover"]),
-        (["--controller", "se3", "--center", "1"], ["--center"]),
-        (["--controller", "se3", "--height", "high"], ["--height"]),
-        (
-            ["--controller", "pd", "--trajectory", "circle", "--radius", "1", "--height", "1"],
-            ["--controller", "pd", "hover"],
-        ),
-        (
-            ["--controller", "lqr", "--trajectory", "line", "--start", "0,0,0", "--end", "1,0,0"],
-            ["--controller", "lqr", "hover"],
-        ),
-    ],
-)
-def test_cli_refuses_bad_closed_loop_options(argv, names, tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
-    rc, stdout, err = run([*BASE, *argv])
-    assert rc == 2
-    assert err.count("\n") == 1 and "Traceback" not in err
-    for name in names:
-        assert name in err, (name, err)
-    assert not (tmp_path / "x.csv").exists()
 
 
 def test_se3_about_a_hover_equals_se3_about_the_same_rest_as_a_line():

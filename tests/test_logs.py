@@ -1,5 +1,5 @@
 """Flight logs: CSV and NPZ round trips, unit conversion, and every refusal naming the file,
-the line and the column (also through `jaxquad identify`, without a traceback)."""
+the line and the column (through `jaxquad identify`: tests/cli/test_identify.py)."""
 
 from __future__ import annotations
 
@@ -7,42 +7,10 @@ import math
 
 import numpy as np
 import pytest
-from helpers import run as _run
+from helpers import CASES, N, _bad_csv, _log, _table, _write_csv
 
 from jaxquad.errors import UserError
-from jaxquad.sysid.logs import FlightLog, log_columns, read_log, write_log
-
-N = 40
-
-
-def _log(imu: bool = True) -> FlightLog:
-    rng = np.random.default_rng(0)
-    t = 0.01 * np.arange(N)
-    angle = 0.3 * np.sin(t)
-    quat = np.column_stack([np.sin(angle / 2), 0 * t, 0 * t, np.cos(angle / 2)])
-    return FlightLog(
-        t=t,
-        rotor_speed=600.0 + rng.uniform(-5, 5, (N, 4)),
-        pos=rng.normal(size=(N, 3)),
-        quat=quat,
-        vel=rng.normal(size=(N, 3)),
-        omega=rng.normal(size=(N, 3)),
-        accel=rng.normal(size=(N, 3)) if imu else None,
-        source="test",
-    )
-
-
-def _write_csv(path, header: list[str], rows: np.ndarray | list) -> None:
-    with open(path, "w") as fh:
-        fh.write(",".join(header) + "\n")
-        for row in rows:
-            fh.write(",".join(str(v) for v in row) + "\n")
-
-
-def _table(log: FlightLog) -> tuple[list[str], np.ndarray]:
-    from jaxquad.sysid.logs import _log_table
-
-    return _log_table(log)
+from jaxquad.sysid.logs import log_columns, read_log, write_log
 
 
 @pytest.mark.parametrize("suffix", [".csv", ".npz"])
@@ -108,66 +76,6 @@ def test_rotor_count_inferred(tmp_path):
 # --------------------------------------------------------------------------- refusals
 
 
-def _bad_csv(tmp_path, edit) -> str:
-    """A CSV log changed by edit(header, rows) -> (header, rows)."""
-    header, table = _table(_log())
-    rows = [list(r) for r in table]
-    header, rows = edit(list(header), rows)
-    path = tmp_path / "bad.csv"
-    _write_csv(path, header, rows)
-    return str(path)
-
-
-def _drop(name):
-    def edit(header, rows):
-        i = header.index(name)
-        return header[:i] + header[i + 1 :], [r[:i] + r[i + 1 :] for r in rows]
-
-    return edit
-
-
-def _set(row, name, value):
-    def edit(header, rows):
-        rows[row][header.index(name)] = value
-        return header, rows
-
-    return edit
-
-
-def _add_column(name, value):
-    def edit(header, rows):
-        return header + [name], [r + [value] for r in rows]
-
-    return edit
-
-
-def _drop_all(*names):
-    def edit(header, rows):
-        for name in names:
-            header, rows = _drop(name)(header, rows)
-        return header, rows
-
-    return edit
-
-
-CASES = {
-    "missing t": (_drop("t"), ["line 1", "'t'"]),
-    "missing rotor": (_drop("w4"), ["line 1", "'w4'", "4 rotors"]),
-    "extra rotor": (_add_column("w5", 600.0), ["line 1", "'w5'", "4 rotors"]),
-    "partial position": (_drop("z"), ["line 1", "'z'"]),
-    "partial quaternion": (_drop("qw"), ["line 1", "'qw'"]),
-    "no pose, no imu": (
-        _drop_all("x", "y", "z", "qx", "qy", "qz", "qw", "roll", "pitch", "yaw", "ax", "ay", "az"),
-        ["line 1", "missing column"],
-    ),
-    "non-finite": (_set(5, "q", "nan"), ["line 7", "'q'"]),
-    "not a number": (_set(3, "x", "abc"), ["line 5", "'abc'"]),
-    "time repeats": (_set(10, "t", 0.09), ["line 12", "time does not increase"]),
-    "negative rotor speed": (_set(8, "w2", -1.0), ["line 10", "'w2'", "negative"]),
-    "quaternion not unit": (_set(20, "qw", 3.0), ["line 22", "quaternion", "norm"]),
-}
-
-
 @pytest.mark.parametrize("case", list(CASES), ids=list(CASES))
 def test_bad_csv_refused(tmp_path, case):
     edit, expected = CASES[case]
@@ -219,50 +127,3 @@ def test_bad_units_refused(tmp_path):
     write_log(path, _log())
     with pytest.raises(UserError, match="--rotor-units"):
         read_log(path, 4, rotor_units="deg/s")
-
-
-@pytest.mark.parametrize("case", ["non-finite", "missing rotor", "time repeats"])
-def test_identify_refuses_bad_log_in_one_line(tmp_path, case):
-    edit, expected = CASES[case]
-    path = _bad_csv(tmp_path, edit)
-    rc, out, err = _run(["identify", path, "--out", tmp_path / "fit.json"])
-    assert rc == 2
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in err, err
-    assert lines[0].startswith("jaxquad identify: error:")
-    assert path in lines[0]
-    for part in expected:
-        assert part in lines[0]
-    assert not (tmp_path / "fit.json").exists()
-
-
-@pytest.mark.parametrize(
-    "argv, expected",
-    [
-        (["--fit", "k_thrust,wings"], "--fit: unknown parameter 'wings'"),
-        (["--out", "fit.txt"], "--out"),
-        (["--plot", "fit.jpg"], "--plot"),
-        (["--params-out", "fit.yaml"], "--params-out"),
-        (["--preset", "blimp"], "--preset blimp"),
-        (["--rotor-units", "deg"], "--rotor-units"),
-        (["--window", "-1"], "--window"),
-        (["--params", "missing.toml"], "missing.toml"),
-    ],
-)
-def test_identify_refuses_bad_options(tmp_path, argv, expected):
-    path = tmp_path / "log.csv"
-    write_log(path, _log())
-    base = ["identify", path, "--out", tmp_path / "fit.json"]
-    rc, _, err = _run(base + argv)
-    assert rc == 2, err
-    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
-    assert expected in err, err
-
-
-def test_identify_refuses_a_log_of_another_vehicle(tmp_path):
-    """A quadcopter log for the hexacopter preset: the rotor columns do not match."""
-    path = tmp_path / "quad.csv"
-    write_log(path, _log())
-    rc, _, err = _run(["identify", path, "--preset", "hexacopter", "--out", tmp_path / "f.json"])
-    assert rc == 2
-    assert "missing column 'w5'" in err and "6 rotors" in err and str(path) in err

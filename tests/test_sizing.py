@@ -1,15 +1,15 @@
-"""Momentum-theory sizing, the brushless motor and battery, and the `jaxquad size` command."""
+"""Momentum-theory sizing, and the brushless motor and battery (the `jaxquad size` command:
+tests/cli/test_size.py)."""
 
 from __future__ import annotations
 
-import json
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import run as run_cli
+from helpers import EXAMPLE, G, hand
 
 import jaxquad
 from jaxquad.errors import UserError
@@ -39,31 +39,6 @@ from jaxquad.extras.sizing import (
     max_forward_tilt,
     size_multirotor,
 )
-
-G = 9.81
-EXAMPLE = dict(mass=1.2, num_rotors=4, rotor_radius=0.12, thrust_ratio=2.0, top_area=0.05)
-
-
-def hand(mass, num_rotors, rotor_radius, thrust_ratio, top_area, rho=1.2, cd=1.3, g=G):
-    """The material's formulas, written out with the math module."""
-    thrust = mass * g / num_rotors
-    area = math.pi * rotor_radius**2
-    v_h = math.sqrt(thrust / (2 * rho * area))
-    return {
-        "hover_thrust_per_rotor": thrust,
-        "disk_area": area,
-        "hover_induced_velocity": v_h,
-        "hover_power_ideal_per_rotor": thrust * v_h,
-        "hover_power_ideal": num_rotors * thrust**1.5 / math.sqrt(2 * rho * area),
-        "hover_throttle": 1 / thrust_ratio,
-        "hover_speed_fraction": 1 / math.sqrt(thrust_ratio),
-        "max_climb_rate": math.sqrt(2 * (thrust_ratio - 1) * mass * g / (rho * cd * top_area)),
-        "max_forward_speed": math.sqrt(
-            2 * mass * g * math.sqrt(thrust_ratio**2 - 1) / (rho * cd * top_area)
-        ),
-        "max_forward_tilt": math.acos(1 / thrust_ratio),
-    }
-
 
 # --------------------------------------------------------------------------- formulas
 
@@ -271,75 +246,3 @@ def test_make_motor_and_battery_refuse_bad_values():
         make_battery(capacity_ah=-1.0, voltage=11.1)
     with pytest.raises(UserError, match="voltage"):
         make_battery(capacity_ah=1.0, voltage="high")
-
-
-# --------------------------------------------------------------------------- command line
-
-
-SIZE = ["size", "--mass", 1.2, "--rotors", 4, "--rotor-radius", 0.12, "--thrust-ratio", 2.0,
-        "--top-area", 0.05]  # fmt: skip
-
-
-def test_cli_json():
-    rc, out, err = run_cli([*SIZE, "--json"])
-    assert (rc, err) == (0, ""), err
-    values = json.loads(out)
-    ref = hand(**EXAMPLE)
-    for key in ("hover_induced_velocity", "hover_power_ideal", "max_climb_rate"):
-        assert values[key] == pytest.approx(ref[key], rel=1e-12)
-    assert values["max_forward_speed"] == pytest.approx(ref["max_forward_speed"], rel=1e-12)
-    assert values["hover_throttle"] == 0.5 and values["figure_of_merit"] == 1.0
-
-
-def test_cli_json_options():
-    rc, out, err = run_cli(
-        [*SIZE, "--rho", 1.0, "--cd", 1.1, "--gravity", 9.8, "--figure-of-merit", 0.6, "--json"]
-    )
-    assert rc == 0, err
-    values = json.loads(out)
-    ref = hand(**EXAMPLE, rho=1.0, cd=1.1, g=9.8)
-    for key, value in ref.items():
-        assert values[key] == pytest.approx(value, rel=1e-12), key
-    assert values["hover_power"] == pytest.approx(ref["hover_power_ideal"] / 0.6, rel=1e-12)
-
-
-def test_cli_text():
-    rc, out, err = run_cli([*SIZE, "--figure-of-merit", 0.7])
-    assert (rc, err) == (0, ""), err
-    assert "hover induced velocity" in out and "5.20635 m/s" in out
-    assert "max forward speed" in out and "22.8651 m/s" in out
-    assert "hover power at FM 0.7" in out
-
-
-@pytest.mark.parametrize(
-    "change, option",
-    [
-        (("--thrust-ratio", 1.0), "--thrust-ratio"),
-        (("--thrust-ratio", 0.5), "--thrust-ratio"),
-        (("--rotors", 0), "--rotors"),
-        (("--rotors", 2.5), "--rotors"),
-        (("--mass", -1), "--mass"),
-        (("--mass", "nan"), "--mass"),
-        (("--rotor-radius", 0), "--rotor-radius"),
-        (("--top-area", "x"), "--top-area"),
-        (("--rho", 0), "--rho"),
-        (("--cd", -1.3), "--cd"),
-        (("--gravity", "inf"), "--gravity"),
-        (("--figure-of-merit", 1.5), "--figure-of-merit"),
-        (("--figure-of-merit", 0), "--figure-of-merit"),
-    ],
-)
-def test_cli_refuses_bad_options(change, option):
-    argv = list(SIZE)
-    if change[0] in argv:
-        argv[argv.index(change[0]) + 1] = change[1]
-    else:
-        argv += list(change)
-    rc, out, err = run_cli(argv)
-    assert rc == 2 and out == ""
-    assert len(err.strip().splitlines()) == 1 and option in err, err
-
-
-def test_cli_requires_options():
-    rc, _, err = run_cli(SIZE[:-2])
-    assert rc == 2 and "--top-area" in err and len(err.strip().splitlines()) == 1

@@ -14,33 +14,23 @@ m/s^2, rotor speeds 2 rad/s.
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import FIT, PRIOR, TRUE, TRUTH, truth_flight
+from helpers import FLIGHT_DURATION as DURATION
+from helpers import FLIGHT_RATE as RATE
 
 import jaxquad
 from jaxquad import sysid
-from jaxquad.cli import main
 from jaxquad.errors import UserError
 from jaxquad.sysid import parameters, prepare, solver
 from jaxquad.sysid.flights import NoiseModel, add_noise, generate_flight
 
-PRIOR = jaxquad.preset("seed004")
-FACTORS = {"k_thrust": 0.6, "k_torque": 1.8, "Ixx": 0.55, "Iyy": 0.8, "Izz": 1.9}
-TRUE = PRIOR.replace(
-    k_thrust=2.98e-6 * FACTORS["k_thrust"],
-    k_torque=1.14e-7 * FACTORS["k_torque"],
-    inertia=np.diag([4.85e-3 * 0.55, 4.85e-3 * 0.8, 8.8e-3 * 1.9]),
-)
-FIT = ("k_thrust", "k_torque", "Ixx", "Iyy", "Izz")
-TRUTH = {n: sysid.scalar_value(TRUE, n) for n in FIT}
 RATIO = TRUTH["k_torque"] / TRUTH["Izz"]
-DURATION, RATE = 12.0, 200.0
 # The judge's bounds: noise-free 0.5 %; noisy 1 % (k_thrust), 3 % (Ixx, Iyy, k_torque/Izz).
 NOISY_BOUND = {"k_thrust": 0.01, "Ixx": 0.03, "Iyy": 0.03}
 
@@ -66,7 +56,7 @@ def check_noisy(result: sysid.FitResult, sigmas: float = 4.0) -> None:
 
 @pytest.fixture(scope="module")
 def flight() -> jaxquad.FlightLog:
-    return generate_flight(TRUE, duration=DURATION, rate=RATE, seed=3, imu=True)
+    return truth_flight()
 
 
 @pytest.fixture(scope="module")
@@ -352,32 +342,3 @@ def test_bad_inputs_refused(flight):
     imu = flight.replace(pos=None, quat=None, vel=None)
     with pytest.raises(UserError, match="drag"):
         sysid.identify(PRIOR, imu, ("k_thrust", "drag"))
-
-
-# --------------------------------------------------------------------------- command line
-
-
-def test_identify_command(tmp_path, flight):
-    log = tmp_path / "flight.csv"
-    jaxquad.write_log(log, add_noise(flight.replace(accel=None), NoiseModel(), 21))
-    out, toml, png = tmp_path / "fit.json", tmp_path / "fit.toml", tmp_path / "fit.png"
-    argv = ["identify", log, "--preset", "seed004", "--fit", "k_thrust,k_torque,inertia"]
-    argv += ["--out", out, "--params-out", toml, "--plot", png]
-    err = io.StringIO()
-    with contextlib.redirect_stderr(err):
-        rc = main([str(a) for a in argv])
-    assert rc == 0, err.getvalue()
-    assert "k_thrust" in err.getvalue()  # the progress display and the summary
-    fit = json.loads(out.read_text())
-    for key in ("k_thrust", "k_torque", "inertia", "stderr", "correlation", "loss"):
-        assert key in fit
-    assert fit["iterations"] > 0 and fit["seconds"] > 0
-    assert set(fit["stderr"]) == set(FIT)
-    assert "k_torque/Izz" in fit["identifiable"]
-    assert np.shape(fit["inertia"]) == (3, 3)
-    assert abs(fit["k_thrust"] / TRUTH["k_thrust"] - 1) < 0.01
-    fitted = jaxquad.load_params(toml)
-    assert float(fitted.k_thrust) == pytest.approx(fit["k_thrust"], rel=1e-12)
-    np.testing.assert_allclose(np.asarray(fitted.inertia), fit["inertia"], rtol=1e-12)
-    assert float(fitted.mass) == 0.45
-    assert png.stat().st_size > 10_000

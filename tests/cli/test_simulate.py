@@ -1,4 +1,5 @@
-"""The `jaxquad` command line: `simulate` end to end, its refusals, and `presets`."""
+"""`jaxquad simulate`: open loop end to end (outputs, precision, controls, initial state,
+parameters), closed loop (--controller, --trajectory), its refusals and its --help."""
 
 from __future__ import annotations
 
@@ -9,16 +10,17 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import run
+from helpers import assert_one_line_refusal, run
 
 import jaxquad
+import jaxquad as jq
 from jaxquad.cli import main
 
 COLUMNS4 = "t,x,y,z,vx,vy,vz,qx,qy,qz,qw,p,q,r,w1,w2,w3,w4,roll,pitch,yaw".split(",")
-PRESET_NAMES = ("seed004", "luukkonen", "crazyflie", "hexacopter", "octocopter")
 DURATION, DT, STEPS = 0.2, 0.005, 40
 SHORT = ["--duration", str(DURATION), "--dt", str(DT)]
 
@@ -258,6 +260,84 @@ def test_diverged_state_exits_3(outdir):
     assert out.exists()
 
 
+# --------------------------------------------------------------------------- closed loop
+
+
+def test_cli_simulate_se3_tracks_the_circle(tmp_path):
+    out = tmp_path / "circle.csv"
+    rc, stdout, err = run(
+        ["simulate", "--controller", "se3", "--trajectory", "circle", "--radius", "2"]
+        + ["--height", "1", "--duration", "6", "--dt", "0.002", "--integrator", "euler"]
+        + ["--out", out]
+    )
+    assert (rc, err) == (0, ""), err
+    assert "position error" in stdout
+    header = out.read_text().splitlines()[0].split(",")
+    table = np.loadtxt(out, delimiter=",", skiprows=1)
+    assert table.shape == (3001, len(header))
+    t, pos = table[:, 0], table[:, 1:4]
+    np.testing.assert_allclose(pos[0], [2.0, 0.0, 1.0], atol=1e-6)
+    reference = jq.circle(2.0, 1.0, 6.0)
+    ref = np.asarray(jax.jit(jax.vmap(lambda tt: reference(tt).pos))(jnp.asarray(t)))
+    assert np.abs(pos - ref).max() < 0.01  # float32, Euler steps
+
+
+def test_cli_simulate_lqr_recovers_a_hexacopter(tmp_path):
+    init = tmp_path / "init.json"
+    init.write_text(json.dumps({"pos": [0.2, 0.0, 1.1], "omega": [1.0, 0.0, 0.0]}))
+    out = tmp_path / "lqr.npz"
+    rc, stdout, err = run(
+        ["simulate", "--preset", "hexacopter", "--controller", "lqr", "--height", "1"]
+        + ["--duration", "3", "--dt", "0.001", "--integrator", "euler", "--init", init]
+        + ["--x64", "--out", out]
+    )
+    assert (rc, err) == (0, ""), err
+    data = np.load(out)
+    final = [float(data[c][-1]) for c in ("x", "y", "z")]
+    np.testing.assert_allclose(final, [0.0, 0.0, 1.0], atol=1e-3)
+
+
+BASE = ["simulate", "--duration", "1", "--dt", "0.01", "--out", "x.csv"]
+
+
+@pytest.mark.parametrize(
+    "argv, names",
+    [
+        (["--controller", "fly"], ["--controller", "fly"]),
+        (["--controller", "se3", "--scenario", "seed004"], ["--scenario", "--controller"]),
+        (["--trajectory", "circle", "--scenario", "seed004"], ["--trajectory"]),
+        (["--rate", "100", "--scenario", "seed004"], ["--rate"]),
+        (["--controller", "se3", "--rate", "0"], ["--rate"]),
+        (["--controller", "se3", "--rate", "300"], ["--rate", "300"]),
+        (["--controller", "se3", "--rate", "1000"], ["--rate", "1000"]),
+        (["--controller", "se3", "--trajectory", "spiral"], ["--trajectory", "spiral"]),
+        (["--controller", "se3", "--trajectory", "circle", "--height", "1"], ["--radius"]),
+        (["--controller", "se3", "--trajectory", "circle", "--radius", "-1"], ["--radius"]),
+        (["--controller", "se3", "--trajectory", "line", "--radius", "1"], ["--radius"]),
+        (["--controller", "se3", "--trajectory", "hover", "--radius", "1"], ["--radius"]),
+        (["--controller", "se3", "--trajectory", "hover", "x.csv"], ["--trajectory", "hover"]),
+        (["--controller", "se3", "--center", "1"], ["--center"]),
+        (["--controller", "se3", "--height", "high"], ["--height"]),
+        (
+            ["--controller", "pd", "--trajectory", "circle", "--radius", "1", "--height", "1"],
+            ["--controller", "pd", "hover"],
+        ),
+        (
+            ["--controller", "lqr", "--trajectory", "line", "--start", "0,0,0", "--end", "1,0,0"],
+            ["--controller", "lqr", "hover"],
+        ),
+    ],
+)
+def test_cli_refuses_bad_closed_loop_options(argv, names, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    rc, stdout, err = run([*BASE, *argv])
+    assert rc == 2
+    assert err.count("\n") == 1 and "Traceback" not in err
+    for name in names:
+        assert name in err, (name, err)
+    assert not (tmp_path / "x.csv").exists()
+
+
 # --------------------------------------------------------------------------- refusals
 
 
@@ -403,16 +483,6 @@ def fill(argv: list[str], outdir: Path, files: dict[str, Path]) -> list[str]:
     return [a.format(**names) for a in argv]
 
 
-def assert_one_line_refusal(rc: int, out: str, err: str, fragments: list[str]) -> None:
-    assert rc == 2, (rc, err)
-    assert out == ""
-    assert err.endswith("\n") and err.count("\n") == 1, err
-    assert "Traceback" not in err
-    assert err.startswith("jaxquad"), err
-    for fragment in fragments:
-        assert fragment in err, (fragment, err)
-
-
 @pytest.mark.parametrize(("case", "argv", "fragments"), BAD_ARGS, ids=[c[0] for c in BAD_ARGS])
 def test_bad_input_is_one_line_on_stderr(capsys, outdir, bad_files, case, argv, fragments):
     refused = outdir / "refused.csv"
@@ -421,13 +491,6 @@ def test_bad_input_is_one_line_on_stderr(capsys, outdir, bad_files, case, argv, 
     out, err = capsys.readouterr()
     assert_one_line_refusal(rc, out, err, fragments)
     assert not refused.exists()
-
-
-def test_no_command_and_unknown_command():
-    rc, out, err = run([])
-    assert_one_line_refusal(rc, out, err, ["COMMAND"])
-    rc, out, err = run(["fly"])
-    assert_one_line_refusal(rc, out, err, ["fly"])
 
 
 def _console_script() -> list[str]:
@@ -456,18 +519,7 @@ def test_installed_command_prints_no_traceback(outdir, bad_files, argv, fragment
     assert_one_line_refusal(proc.returncode, proc.stdout, proc.stderr, fragments)
 
 
-# --------------------------------------------------------------------------- presets, help
-
-
-def test_presets_lists_all_with_sources():
-    rc, out, err = run(["presets"])
-    assert (rc, err) == (0, "")
-    lines = out.strip().splitlines()
-    assert len(lines) == 1 + len(PRESET_NAMES)
-    for name, line in zip(PRESET_NAMES, lines[1:], strict=True):
-        assert line.split()[0] == name
-        assert jaxquad.preset_source(name) in line
-        assert int(line.split()[1]) == jaxquad.preset(name).num_rotors
+# --------------------------------------------------------------------------- help
 
 
 def test_simulate_help_documents_every_option(capsys):

@@ -1,0 +1,102 @@
+"""`jaxquad identify`: a fit from a noisy log of the truth end to end, and the refusals of
+bad logs and options in one line without a traceback."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+
+import numpy as np
+import pytest
+from helpers import CASES, FIT, TRUTH, _bad_csv, _log, truth_flight
+from helpers import run as _run
+
+import jaxquad
+from jaxquad.cli import main
+from jaxquad.sysid.flights import NoiseModel, add_noise
+from jaxquad.sysid.logs import write_log
+
+
+@pytest.fixture(scope="module")
+def flight() -> jaxquad.FlightLog:
+    return truth_flight()
+
+
+# --------------------------------------------------------------------------- the fit
+
+
+def test_identify_command(tmp_path, flight):
+    log = tmp_path / "flight.csv"
+    jaxquad.write_log(log, add_noise(flight.replace(accel=None), NoiseModel(), 21))
+    out, toml, png = tmp_path / "fit.json", tmp_path / "fit.toml", tmp_path / "fit.png"
+    argv = ["identify", log, "--preset", "seed004", "--fit", "k_thrust,k_torque,inertia"]
+    argv += ["--out", out, "--params-out", toml, "--plot", png]
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        rc = main([str(a) for a in argv])
+    assert rc == 0, err.getvalue()
+    assert "k_thrust" in err.getvalue()  # the progress display and the summary
+    fit = json.loads(out.read_text())
+    for key in ("k_thrust", "k_torque", "inertia", "stderr", "correlation", "loss"):
+        assert key in fit
+    assert fit["iterations"] > 0 and fit["seconds"] > 0
+    assert set(fit["stderr"]) == set(FIT)
+    assert "k_torque/Izz" in fit["identifiable"]
+    assert np.shape(fit["inertia"]) == (3, 3)
+    assert abs(fit["k_thrust"] / TRUTH["k_thrust"] - 1) < 0.01
+    fitted = jaxquad.load_params(toml)
+    assert float(fitted.k_thrust) == pytest.approx(fit["k_thrust"], rel=1e-12)
+    np.testing.assert_allclose(np.asarray(fitted.inertia), fit["inertia"], rtol=1e-12)
+    assert float(fitted.mass) == 0.45
+    assert png.stat().st_size > 10_000
+
+
+# --------------------------------------------------------------------------- refusals
+
+
+@pytest.mark.parametrize("case", ["non-finite", "missing rotor", "time repeats"])
+def test_identify_refuses_bad_log_in_one_line(tmp_path, case):
+    edit, expected = CASES[case]
+    path = _bad_csv(tmp_path, edit)
+    rc, out, err = _run(["identify", path, "--out", tmp_path / "fit.json"])
+    assert rc == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert lines[0].startswith("jaxquad identify: error:")
+    assert path in lines[0]
+    for part in expected:
+        assert part in lines[0]
+    assert not (tmp_path / "fit.json").exists()
+
+
+@pytest.mark.parametrize(
+    "argv, expected",
+    [
+        (["--fit", "k_thrust,wings"], "--fit: unknown parameter 'wings'"),
+        (["--out", "fit.txt"], "--out"),
+        (["--plot", "fit.jpg"], "--plot"),
+        (["--params-out", "fit.yaml"], "--params-out"),
+        (["--preset", "blimp"], "--preset blimp"),
+        (["--rotor-units", "deg"], "--rotor-units"),
+        (["--window", "-1"], "--window"),
+        (["--params", "missing.toml"], "missing.toml"),
+    ],
+)
+def test_identify_refuses_bad_options(tmp_path, argv, expected):
+    path = tmp_path / "log.csv"
+    write_log(path, _log())
+    base = ["identify", path, "--out", tmp_path / "fit.json"]
+    rc, _, err = _run(base + argv)
+    assert rc == 2, err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert expected in err, err
+
+
+def test_identify_refuses_a_log_of_another_vehicle(tmp_path):
+    """A quadcopter log for the hexacopter preset: the rotor columns do not match."""
+    path = tmp_path / "quad.csv"
+    write_log(path, _log())
+    rc, _, err = _run(["identify", path, "--preset", "hexacopter", "--out", tmp_path / "f.json"])
+    assert rc == 2
+    assert "missing column 'w5'" in err and "6 rotors" in err and str(path) in err

@@ -1,0 +1,131 @@
+"""`jaxquad sweep`: one-line errors, resuming after a kill, and several devices and processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import small_study
+
+from jaxquad import sweep
+from jaxquad.cli import main
+
+
+def _cli(*args, env_extra=None, **kw):
+    env = dict(os.environ, **(env_extra or {}))
+    return subprocess.run(
+        [sys.executable, "-m", "jaxquad.cli", "sweep", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        **kw,
+    )
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--n", "0"], "--n"),
+        (["--duration", "0.2"], "--duration"),
+        (["--preset", "blimp"], "--preset blimp"),
+        (["--params", "missing.toml"], "--params"),
+        (["--config", "missing.toml"], "missing.toml"),
+        (["--chunk", "x"], "--chunk"),
+        (["--coordinator", "localhost:1"], "--num-processes"),
+    ],
+)
+def test_cli_errors_are_one_line(tmp_path, capsys, args, needle):
+    status = main(["sweep", "--out", str(tmp_path / "out"), *args])
+    err = capsys.readouterr().err
+    assert status == 2 and needle in err and err.count("\n") == 1
+    assert "Traceback" not in err
+
+
+def _reference(tmp_path: Path, config: Path, chunk: int) -> Path:
+    """An uninterrupted sweep in this process (its program is shared with the other tests)."""
+    out = tmp_path / "reference"
+    sweep.run_sweep(sweep.load_study(config), out, chunk=chunk, progress=False, plots=False)
+    return out
+
+
+@pytest.mark.multiprocess
+def test_cli_resume_after_a_kill_gives_the_uninterrupted_summary(tmp_path):
+    config = small_study(tmp_path, n=6144)
+    reference = _reference(tmp_path, config, chunk=3000)
+    out = tmp_path / "killed"
+    args = ["--config", str(config), "--out", str(out), "--chunk", "1024", "--no-plots"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "jaxquad.cli", "sweep", *args, "--quiet"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.time() + 240
+    while not (out / "chunks" / "chunk-000001.npz").exists():
+        assert proc.poll() is None and time.time() < deadline
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = sorted(p.name for p in (out / "chunks").glob("chunk-*.npz"))
+    assert 2 <= len(done) < 6 and not (out / "summary.json").exists()
+    resumed = _cli("--out", str(out), "--resume", "--no-plots", timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "recovered" in resumed.stdout  # the summary table
+    assert (out / "summary.json").read_bytes() == (reference / "summary.json").read_bytes()
+    with np.load(out / "vehicles.npz") as a, np.load(reference / "vehicles.npz") as b:
+        for key in a.files:
+            np.testing.assert_array_equal(a[key], b[key])
+    np.testing.assert_array_equal(
+        np.load(out / "altitude.npy"), np.load(reference / "altitude.npy")
+    )
+
+
+@pytest.mark.multiprocess
+def test_several_devices_and_two_processes_give_the_same_summary(tmp_path):
+    config = small_study(tmp_path, n=2500)
+    expected = (_reference(tmp_path, config, chunk=2500) / "summary.json").read_bytes()
+    common = ["--config", str(config), "--quiet", "--no-plots", "--chunk", "700"]
+    # Two processes on this machine, coordinated by jax.distributed, share the chunks; each
+    # splits the CPU into 3 devices (--cpu-devices overrides the XLA_FLAGS device count).
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    dist = ["--coordinator", f"localhost:{port}", "--num-processes", "2"]
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "jaxquad.cli",
+                "sweep",
+                *common,
+                "--out",
+                str(tmp_path / "multi"),
+                *dist,
+                "--process-id",
+                str(i),
+                "--cpu-devices",
+                "3",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2"),
+        )
+        for i in range(2)
+    ]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    assert (tmp_path / "multi" / "summary.json").read_bytes() == expected
+    # Process 0 ran chunks 0 and 2 of the four (700 + 700 vehicles) on its 3 devices,
+    # process 1 the others.
+    run = json.loads((tmp_path / "multi" / "run.json").read_text())
+    assert run["vehicles_simulated"] == 1400 and len(run["devices"]) == 3
+    assert run["processes"] == 2
