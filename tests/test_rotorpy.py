@@ -26,12 +26,13 @@ import jaxquad  # noqa: E402
 DT = 1e-3
 
 # Max abs difference allowed over the whole 2 s flight. RK4 at 1 ms reaches about 1e-10 m.
+# About five times the largest difference seen over the three variants, so a regression shows.
 TOLERANCES = {
-    "pos": 1e-6,  # m
-    "vel": 1e-6,  # m/s
-    "quat": 1e-6,
-    "omega": 1e-6,  # rad/s
-    "rotor_speed": 1e-5,  # rad/s (of about 1800)
+    "pos": 1e-9,  # m
+    "vel": 1.5e-9,  # m/s
+    "quat": 1e-10,
+    "omega": 1e-9,  # rad/s
+    "rotor_speed": 3e-8,  # rad/s (of about 1800)
 }
 
 
