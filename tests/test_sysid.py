@@ -2,7 +2,7 @@
 
 The truth is a "+" quadcopter with the seed004 geometry and mass but k_thrust, k_torque and
 the inertia 0.55 to 1.9 times the preset's; every fit starts from the seed004 preset. Logs
-come from jaxquad's own closed-loop flights and, for the judge's situation, from an
+come from jaxquad's own closed-loop flights and, for logs that jaxquad did not make, from an
 independent simulator (scipy's DOP853 on the "+" equations written out here, replaying the
 flight's zero-order-hold rotor speeds). All flights last 12 s at 200 Hz, so that the fits
 share one compiled function.
@@ -31,8 +31,8 @@ from jaxquad.sysid import parameters, prepare, solver
 from jaxquad.sysid.flights import NoiseModel, add_noise, generate_flight
 
 RATIO = TRUTH["k_torque"] / TRUTH["Izz"]
-# The judge's bounds: noise-free 0.5 %; noisy 1 % (k_thrust), 3 % (Ixx, Iyy, k_torque/Izz).
-NOISY_BOUND = {"k_thrust": 0.01, "Ixx": 0.03, "Iyy": 0.03}
+# Twice what docs/identification.md states for noisy logs, so that a regression shows.
+NOISY_BOUND = {"k_thrust": 0.002, "Ixx": 0.01, "Iyy": 0.01, "k_torque/Izz": 0.008}
 
 
 def relative_errors(result: sysid.FitResult) -> dict[str, float]:
@@ -42,11 +42,10 @@ def relative_errors(result: sysid.FitResult) -> dict[str, float]:
 
 
 def check_noisy(result: sysid.FitResult, sigmas: float = 4.0) -> None:
-    """Within the judge's bounds and within `sigmas` stated standard errors."""
+    """Within the documented bounds and within `sigmas` stated standard errors."""
     err = relative_errors(result)
     for name, bound in NOISY_BOUND.items():
         assert abs(err[name]) < bound, (name, err)
-    assert abs(err["k_torque/Izz"]) < 0.03, err
     for name in FIT:
         rel_se = result.stderr[name] / result.values[name]
         assert abs(err[name]) < sigmas * rel_se, (name, err[name], rel_se)
@@ -245,7 +244,7 @@ def test_independent_simulator_noise_free(independent, flight):
     assert np.abs(independent.pos - flight.pos).max() < 1e-5  # the same flight, open loop
     result = sysid.identify(PRIOR, independent, FIT)
     err = relative_errors(result)
-    assert max(abs(e) for e in err.values()) < 1e-4, err  # the judge asks for 0.5 %
+    assert max(abs(e) for e in err.values()) < 5e-8, err  # documented: below 1e-8
 
 
 def test_independent_simulator_noisy_pose_only(independent):

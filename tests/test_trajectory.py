@@ -414,7 +414,7 @@ def test_policy_replay_reproduces_the_path(seed, lap):
     assert float(jnp.max(jnp.abs(states.omega - ref.omega))) < 1e-7
 
 
-# --------------------------------------------------------------------------- the ZOH judge
+# --------------------------------------------------------------------------- replaying the ZOH CSV
 def test_zoh_sampled_at_step_start_is_worse(seed, lap):
     """Holding the reference rotor speed of each step's start, w(t_k), delays the inputs by
     dt/2: the open-loop replay then leaves the circle by more than 1 cm."""

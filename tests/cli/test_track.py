@@ -32,7 +32,7 @@ def seed() -> jaxquad.Params:
     return jaxquad.preset("seed004", dtype=jnp.float64)
 
 
-# --------------------------------------------------------------------------- the ZOH judge
+# --------------------------------------------------------------------------- replaying the ZOH CSV
 
 
 SEED = {
@@ -93,7 +93,7 @@ def _fly_zoh_independently(t_rows: np.ndarray, w_rows: np.ndarray, x0: np.ndarra
 
 
 @pytest.fixture(scope="module")
-def judge_csv(tmp_path_factory) -> Path:
+def track_csv(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("track") / "circle.csv"
     rc, out, err = run(
         [
@@ -118,8 +118,8 @@ def judge_csv(tmp_path_factory) -> Path:
     return path
 
 
-def test_track_csv_rows_and_start(judge_csv):
-    header, table = read_csv(judge_csv)
+def test_track_csv_rows_and_start(track_csv):
+    header, table = read_csv(track_csv)
     assert header == COLUMNS4
     assert table.shape == (STEPS + 1, len(COLUMNS4))
     np.testing.assert_allclose(table[:, 0], np.arange(STEPS + 1) * DT, rtol=1e-15)
@@ -132,11 +132,11 @@ def test_track_csv_rows_and_start(judge_csv):
     assert table[0, 17] < table[0, 15]  # roll torque k l (w4^2 - w2^2) < 0 at t = 0+
 
 
-def test_zoh_replay_of_the_csv_stays_on_the_circle(judge_csv, seed):
+def test_zoh_replay_of_the_csv_stays_on_the_circle(track_csv, seed):
     """The CRUCIAL check: the CSV's w columns flown open loop as zero-order-hold commands from
     the CSV's first state stay within 1 cm of the circle for the whole lap, by jaxquad.rollout
     and by the independent solve_ivp simulator. (Measured: about 2e-8 m for both.)"""
-    header, table = read_csv(judge_csv)
+    header, table = read_csv(track_csv)
     col = {name: table[:, i] for i, name in enumerate(header)}
     t = col["t"]
     w = table[:, header.index("w1") : header.index("w4") + 1]
@@ -159,7 +159,7 @@ def test_zoh_replay_of_the_csv_stays_on_the_circle(judge_csv, seed):
         to_ref = np.linalg.norm(pos - ref, axis=1).max()
         to_circle = np.hypot(np.hypot(pos[:, 0], pos[:, 1]) - RADIUS, pos[:, 2] - HEIGHT).max()
         print(f"{name}: max deviation from the reference {to_ref:.3g} m, circle {to_circle:.3g} m")
-        assert to_circle < 0.01, name  # the judge's criterion
+        assert to_circle < 0.01, name  # within 1 cm of the circle
         assert to_ref < 0.01, name
         assert to_ref < 1e-6, name  # what the discretisation actually achieves
     assert np.abs(jq - ind).max() < 1e-6
