@@ -166,9 +166,10 @@ def test_every_controller_recovers_a_disturbed_attitude_to_hover(name):
 
 def test_se3_tracks_a_circle_with_parameters_off_by_ten_percent():
     """SE(3) on the 2 m, 1 m high, 6 s circle (rest to rest, up to 4.6 m/s and 10.5 m/s^2):
-    the nominal vehicle tracks it to well under a millimetre, and each of 63 vehicles whose
-    mass, inertia and thrust coefficient are off by up to +-10 % (the 8 corners included),
-    flown by the controller built for the nominal one, stays stable and within 5 cm."""
+    the nominal vehicle tracks it to 1e-7 m, and each of 63 vehicles whose mass, inertia and
+    thrust coefficient are off by up to +-10 % (the 8 corners included), flown by the
+    controller built for the nominal one, stays stable and within 3 cm (as documented in
+    docs/trajectories-and-control.md)."""
     p = jq.preset("seed004")
     reference = jq.circle(2.0, 1.0, 6.0)
     policy = jq.make_se3(p, reference)
@@ -189,8 +190,8 @@ def test_se3_tracks_a_circle_with_parameters_off_by_ten_percent():
     error = np.linalg.norm(np.asarray(states.pos) - ref[None], axis=-1)  # (n, T)
     assert np.all(np.asarray(jq.is_finite(states)))
     print(f"nominal max error {error[0].max():.3g} m; batch max {error[1:].max():.3g} m")
-    assert error[0].max() < 1e-4
-    assert error[1:].max() < 0.05
+    assert error[0].max() < 2e-7
+    assert error[1:].max() < 0.035
     assert error[1:, -1].max() < 0.01  # and the integral term has settled at the end
 
 
