@@ -164,6 +164,7 @@ def test_every_controller_recovers_a_disturbed_attitude_to_hover(name):
 # --------------------------------------------------------------------------- tracking
 
 
+@pytest.mark.slow
 def test_se3_tracks_a_circle_with_parameters_off_by_ten_percent():
     """SE(3) on the 2 m, 1 m high, 6 s circle (rest to rest, up to 4.6 m/s and 10.5 m/s^2):
     the nominal vehicle tracks it to 1e-7 m, and each of 63 vehicles whose mass, inertia and

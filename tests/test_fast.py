@@ -107,6 +107,7 @@ def test_fast_dynamics_equals_vmap_of_dynamics_for_every_term(on):
         _close(jax.tree.map(lambda x: x.T, got), want, 1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "terms, rotors, euler, gradient",
     [
@@ -196,6 +197,7 @@ def test_closed_loop_batch_equals_vmap_of_the_plain_loop():
     _close(got, want, 1e-10)
 
 
+@pytest.mark.slow
 def test_held_policies_sample_all_vehicles_under_one_branch_as_each_alone():
     """batch_rollout samples a `SampleAndHold` for all vehicles under one `lax.cond` (its
     clock is shared); a single rollout selects per vehicle. The same states, for a period of

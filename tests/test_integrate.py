@@ -215,6 +215,7 @@ def test_policy_memory_is_carried_through_the_scan():
     assert float(jnp.abs(states.vel[-1, 2])) < 0.4  # the feedback damps the climb (0.5 m/s)
 
 
+@pytest.mark.slow
 def test_batch_rollout_equals_vmap_of_rollout():
     p = jq.preset("crazyflie")
     n = 5
@@ -260,6 +261,7 @@ def test_batch_rollout_equals_vmap_of_rollout():
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=1e-13), blocked, pol)
 
 
+@pytest.mark.slow
 def test_blocks_hold_real_vehicles_so_results_do_not_depend_on_n():
     """Forward blocks read the inputs in place; when the block size does not divide N the
     last block starts earlier (repeating vehicles of the one before it), so every vehicle is
@@ -380,6 +382,7 @@ def test_gradients_through_a_full_model_match_finite_differences():
     np.testing.assert_allclose(jnp.sum(g_state.omega), fd, rtol=2e-5)
 
 
+@pytest.mark.slow
 def test_batch_gradients_in_blocks_equal_those_of_single_rollouts():
     """Reverse and forward mode through batch_rollout (whose derivatives run their own blocks
     and split components) against vmap of rollout, per vehicle, for a policy and commands.
@@ -689,6 +692,7 @@ print(json.dumps(out))
 """
 
 
+@pytest.mark.slow
 @pytest.mark.multiprocess
 def test_batch_rollout_over_several_devices_matches_one_device():
     """On 2 CPU devices, `mesh=`, a `jax.set_mesh` context and an eager state0 placed with a

@@ -48,6 +48,7 @@ def test_notebooks_exist():
     assert NOTEBOOK_DIR / "01_quickstart.ipynb" in NOTEBOOKS
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
 def test_notebook_runs(path, tmp_path, monkeypatch):
     nb = _execute(path, tmp_path, monkeypatch)

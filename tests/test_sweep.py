@@ -126,6 +126,7 @@ def test_draws_have_the_study_spread_and_a_valid_start():
 # --------------------------------------------------------------------------- flight statistics
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("trajectory", ["hover", "circle"])
 def test_flight_statistics_match_the_saved_trajectory(tmp_path, trajectory):
     """The recorder's online statistics equal those computed from every saved state of an

@@ -240,6 +240,7 @@ def independent(flight):
     return _independent_log(flight)
 
 
+@pytest.mark.slow
 def test_independent_simulator_noise_free(independent, flight):
     assert np.abs(independent.pos - flight.pos).max() < 1e-5  # the same flight, open loop
     result = sysid.identify(PRIOR, independent, FIT)
@@ -297,6 +298,7 @@ def test_shooting_loss_is_the_fitted_loss(flight):
     assert float(loss) == pytest.approx(problem.linearize(u, z).data, rel=1e-10)
 
 
+@pytest.mark.slow
 def test_extended_model_and_mass(flight):
     """Full inertia tensor, body drag and motor lag fitted too (noise-free); with the mass
     free as well every force scales together, so the mass is held and the ratios reported."""

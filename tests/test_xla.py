@@ -12,6 +12,7 @@ import jaxquad as jq
 from jaxquad.fast import forward_chunk
 
 
+@pytest.mark.slow
 def test_compiler_options_change_compile_time_only():
     """A program compiled with jaxquad.COMPILER_OPTIONS (XLA's elemental CPU emitters) gives
     the states and gradients of XLA's default options: the crazyflie (rotor drag, motor lag)

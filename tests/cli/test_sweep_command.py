@@ -56,6 +56,7 @@ def _reference(tmp_path: Path, config: Path, chunk: int) -> Path:
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.multiprocess
 def test_cli_resume_after_a_kill_gives_the_uninterrupted_summary(tmp_path):
     config = small_study(tmp_path, n=6144)
@@ -87,6 +88,7 @@ def test_cli_resume_after_a_kill_gives_the_uninterrupted_summary(tmp_path):
     )
 
 
+@pytest.mark.slow
 @pytest.mark.multiprocess
 def test_several_devices_and_two_processes_give_the_same_summary(tmp_path):
     config = small_study(tmp_path, n=2500)
