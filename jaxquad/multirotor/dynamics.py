@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxquad.fast.components import unstack
-from jaxquad.multirotor.params import Params
+from jaxquad.multirotor.params import Params, leaf_ndims
 from jaxquad.multirotor.rotors import (
     effective_rotor_speed,
     hover_speed,
@@ -150,10 +150,17 @@ def dynamics(params: Params, state: State | EulerState, command: Array) -> State
 
 
 def hover_state(params: Params) -> State:
-    """At the origin, level, at rest, every rotor at `hover_speed`."""
+    """At the origin, level, at rest, every rotor at `hover_speed`; with batched `params` (any
+    leaf with a leading batch axis), one state per vehicle."""
     dtype = params.mass.dtype
-    w = hover_speed(params)
-    zeros3 = jnp.zeros(params.mass.shape + (3,), dtype)
-    quat = jnp.zeros(params.mass.shape + (4,), dtype).at[..., 3].set(1.0)
-    rotor = jnp.broadcast_to(w[..., None], params.mass.shape + (params.num_rotors,))
+    batch = jnp.broadcast_shapes(
+        *(
+            getattr(params, name).shape[: getattr(params, name).ndim - nd]
+            for name, nd in leaf_ndims().items()
+        )
+    )
+    w = jnp.broadcast_to(hover_speed(params), batch)
+    zeros3 = jnp.zeros(batch + (3,), dtype)
+    quat = jnp.zeros(batch + (4,), dtype).at[..., 3].set(1.0)
+    rotor = jnp.broadcast_to(w[..., None], batch + (params.num_rotors,))
     return State(zeros3, zeros3, quat, zeros3, rotor.astype(dtype))
