@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 import os
 import tempfile
@@ -20,7 +19,8 @@ import jax
 import numpy as np
 
 from jaxquad.errors import UserError
-from jaxquad.state import State, quat_to_euler
+from jaxquad.multirotor.params import parse_json
+from jaxquad.multirotor.state import State, quat_to_euler
 
 __all__ = [
     "trajectory_columns",
@@ -60,13 +60,22 @@ def trajectory_table(t: np.ndarray, states: State) -> np.ndarray:
     )
 
 
+def _umask_mode() -> int:
+    """The mode `open` gives a new file: 0o666 less the process's umask."""
+    umask = os.umask(0o022)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 def _atomic_write(path: Path, write: Any) -> None:
-    """Write through a temporary file in the same folder, then rename over `path`."""
+    """Write through a temporary file in the same folder, then rename over `path`; the file
+    gets the mode any program's would (mkstemp's is 0600, unreadable for the user's group)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     os.close(fd)
     try:
         write(Path(tmp))
+        os.chmod(tmp, _umask_mode())
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -222,10 +231,7 @@ def read_init(path: str | Path, num_rotors: int) -> dict[str, np.ndarray]:
         raise UserError(f"{name}: no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise UserError(f"{name}: cannot read ({exc})") from None
-    try:
-        values = json.loads(text, object_pairs_hook=_no_duplicates(name))
-    except json.JSONDecodeError as exc:
-        raise UserError(f"{name}: line {exc.lineno}: invalid JSON: {exc.msg}") from None
+    values = parse_json(text, name)
     if not isinstance(values, dict):
         raise UserError(
             f"{name}: expected a JSON object with keys pos, vel, quat, omega, rotor_speed"
@@ -248,20 +254,6 @@ def read_init(path: str | Path, num_rotors: int) -> dict[str, np.ndarray]:
     if "rotor_speed" in out and np.any(out["rotor_speed"] < 0):
         raise UserError(f"{name}: key 'rotor_speed': rotor speeds must be non-negative")
     return out
-
-
-def _no_duplicates(name: str) -> Any:
-    """A `json.loads` object hook that refuses a key given twice in one object."""
-
-    def hook(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for key, value in pairs:
-            if key in out:
-                raise UserError(f"{name}: key '{key}': given twice")
-            out[key] = value
-        return out
-
-    return hook
 
 
 def _vector(value: Any, length: int, where: str) -> np.ndarray:

@@ -7,10 +7,7 @@ flights from several initial states, of a batch of vehicles or with other gains 
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import io
-import json
 import math
 
 import jax
@@ -21,8 +18,7 @@ from scipy.linalg import solve_continuous_are
 from scipy.spatial.transform import Rotation
 
 import jaxquad as jq
-from jaxquad._fast import _rollout
-from jaxquad.cli import main
+from jaxquad.fast import scan_rollout_jit
 
 RECOVERY_PRESETS = ["seed004", "hexacopter", "crazyflie"]
 CONTROLLERS = ["pd", "cascaded", "se3", "lqr"]
@@ -168,11 +164,13 @@ def test_every_controller_recovers_a_disturbed_attitude_to_hover(name):
 # --------------------------------------------------------------------------- tracking
 
 
+@pytest.mark.slow
 def test_se3_tracks_a_circle_with_parameters_off_by_ten_percent():
     """SE(3) on the 2 m, 1 m high, 6 s circle (rest to rest, up to 4.6 m/s and 10.5 m/s^2):
-    the nominal vehicle tracks it to well under a millimetre, and each of 63 vehicles whose
-    mass, inertia and thrust coefficient are off by up to +-10 % (the 8 corners included),
-    flown by the controller built for the nominal one, stays stable and within 5 cm."""
+    the nominal vehicle tracks it to 1e-7 m, and each of 63 vehicles whose mass, inertia and
+    thrust coefficient are off by up to +-10 % (the 8 corners included), flown by the
+    controller built for the nominal one, stays stable and within 3 cm (as documented in
+    docs/trajectories-and-control.md)."""
     p = jq.preset("seed004")
     reference = jq.circle(2.0, 1.0, 6.0)
     policy = jq.make_se3(p, reference)
@@ -193,8 +191,8 @@ def test_se3_tracks_a_circle_with_parameters_off_by_ten_percent():
     error = np.linalg.norm(np.asarray(states.pos) - ref[None], axis=-1)  # (n, T)
     assert np.all(np.asarray(jq.is_finite(states)))
     print(f"nominal max error {error[0].max():.3g} m; batch max {error[1:].max():.3g} m")
-    assert error[0].max() < 1e-4
-    assert error[1:].max() < 0.05
+    assert error[0].max() < 2e-7
+    assert error[1:].max() < 0.035
     assert error[1:, -1].max() < 0.01  # and the integral term has settled at the end
 
 
@@ -210,10 +208,10 @@ def test_integral_term_removes_the_steady_state_error_of_a_mass_mismatch():
     s0 = jq.hover_state(nominal).replace(pos=target)
     # The steady state does not depend on the integrator: Euler steps, which compile fast.
     states = jq.rollout(heavy, s0, policy, 1e-3, steps=6000, method="euler")
-    compiled = _rollout._cache_size()
+    compiled = scan_rollout_jit._cache_size()
     proportional = policy.replace(policy=policy.policy.replace(ki=jnp.zeros(3)))
     without = jq.rollout(heavy, s0, proportional, 1e-3, steps=6000, method="euler")
-    assert _rollout._cache_size() == compiled  # a new gain is a new value: no recompilation
+    assert scan_rollout_jit._cache_size() == compiled  # a new gain is a new value: no recompilation
     expected = -0.1 * float(nominal.gravity) / float(policy.policy.kx[2])
     np.testing.assert_allclose(without.pos[-1, 2] - 1.0, expected, rtol=1e-3)
     error = abs(float(states.pos[-1, 2]) - 1.0)
@@ -369,91 +367,6 @@ def test_lqr_hover_brings_perturbed_vehicles_back_in_the_full_nonlinear_model():
     tilt, yaw = _tilt_and_yaw(final.quat)
     np.testing.assert_allclose(tilt, 0.0, atol=0.05)
     np.testing.assert_allclose(yaw, np.degrees(0.5), atol=0.05)
-
-
-# --------------------------------------------------------------------------- command line
-
-
-def run(argv):
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main([str(a) for a in argv])
-    return rc, out.getvalue(), err.getvalue()
-
-
-def test_cli_simulate_se3_tracks_the_circle(tmp_path):
-    out = tmp_path / "circle.csv"
-    rc, stdout, err = run(
-        ["simulate", "--controller", "se3", "--trajectory", "circle", "--radius", "2"]
-        + ["--height", "1", "--duration", "6", "--dt", "0.002", "--integrator", "euler"]
-        + ["--out", out]
-    )
-    assert (rc, err) == (0, ""), err
-    assert "position error" in stdout
-    header = out.read_text().splitlines()[0].split(",")
-    table = np.loadtxt(out, delimiter=",", skiprows=1)
-    assert table.shape == (3001, len(header))
-    t, pos = table[:, 0], table[:, 1:4]
-    np.testing.assert_allclose(pos[0], [2.0, 0.0, 1.0], atol=1e-6)
-    reference = jq.circle(2.0, 1.0, 6.0)
-    ref = np.asarray(jax.jit(jax.vmap(lambda tt: reference(tt).pos))(jnp.asarray(t)))
-    assert np.abs(pos - ref).max() < 0.01  # float32, Euler steps
-
-
-def test_cli_simulate_lqr_recovers_a_hexacopter(tmp_path):
-    init = tmp_path / "init.json"
-    init.write_text(json.dumps({"pos": [0.2, 0.0, 1.1], "omega": [1.0, 0.0, 0.0]}))
-    out = tmp_path / "lqr.npz"
-    rc, stdout, err = run(
-        ["simulate", "--preset", "hexacopter", "--controller", "lqr", "--height", "1"]
-        + ["--duration", "3", "--dt", "0.001", "--integrator", "euler", "--init", init]
-        + ["--x64", "--out", out]
-    )
-    assert (rc, err) == (0, ""), err
-    data = np.load(out)
-    final = [float(data[c][-1]) for c in ("x", "y", "z")]
-    np.testing.assert_allclose(final, [0.0, 0.0, 1.0], atol=1e-3)
-
-
-BASE = ["simulate", "--duration", "1", "--dt", "0.01", "--out", "x.csv"]
-
-
-@pytest.mark.parametrize(
-    "argv, names",
-    [
-        (["--controller", "fly"], ["--controller", "fly"]),
-        (["--controller", "se3", "--scenario", "seed004"], ["--scenario", "--controller"]),
-        (["--trajectory", "circle", "--scenario", "seed004"], ["--trajectory"]),
-        (["--rate", "100", "--scenario", "seed004"], ["--rate"]),
-        (["--controller", "se3", "--rate", "0"], ["--rate"]),
-        (["--controller", "se3", "--rate", "300"], ["--rate", "300"]),
-        (["--controller", "se3", "--rate", "1000"], ["--rate", "1000"]),
-        (["--controller", "se3", "--trajectory", "spiral"], ["--trajectory", "spiral"]),
-        (["--controller", "se3", "--trajectory", "circle", "--height", "1"], ["--radius"]),
-        (["--controller", "se3", "--trajectory", "circle", "--radius", "-1"], ["--radius"]),
-        (["--controller", "se3", "--trajectory", "line", "--radius", "1"], ["--radius"]),
-        (["--controller", "se3", "--trajectory", "hover", "--radius", "1"], ["--radius"]),
-        (["--controller", "se3", "--trajectory", "hover", "x.csv"], ["--trajectory", "hover"]),
-        (["--controller", "se3", "--center", "1"], ["--center"]),
-        (["--controller", "se3", "--height", "high"], ["--height"]),
-        (
-            ["--controller", "pd", "--trajectory", "circle", "--radius", "1", "--height", "1"],
-            ["--controller", "pd", "hover"],
-        ),
-        (
-            ["--controller", "lqr", "--trajectory", "line", "--start", "0,0,0", "--end", "1,0,0"],
-            ["--controller", "lqr", "hover"],
-        ),
-    ],
-)
-def test_cli_refuses_bad_closed_loop_options(argv, names, tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
-    rc, stdout, err = run([*BASE, *argv])
-    assert rc == 2
-    assert err.count("\n") == 1 and "Traceback" not in err
-    for name in names:
-        assert name in err, (name, err)
-    assert not (tmp_path / "x.csv").exists()
 
 
 def test_se3_about_a_hover_equals_se3_about_the_same_rest_as_a_line():

@@ -1,6 +1,6 @@
 """Parameter files, presets, and the controls / initial-state readers of jaxquad.
 
-Every bad input named in INTERFACE.md must be refused with a `UserError` whose one-line
+Every bad input of the documented file formats must be refused with a `UserError` whose one-line
 message names the file and the key (parameter files, init files) or the line (CSV files).
 """
 
@@ -25,7 +25,7 @@ from hypothesis import HealthCheck, given, settings
 import jaxquad
 from jaxquad.errors import UserError
 from jaxquad.io import controls_to_steps, read_controls, read_csv_table, read_init
-from jaxquad.params import (
+from jaxquad.multirotor.params import (
     Terms,
     load_params,
     params_from_dict,

@@ -4,75 +4,18 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import signal
-import socket
-import subprocess
-import sys
-import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import small_study
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import jaxquad as jq
-from jaxquad import sweep
-from jaxquad.cli import main
-
-# A short study that runs in seconds: 1 s of flight at 2 ms steps.
-SMALL = """
-n = {n}
-seed = 7
-duration = 1.0
-dt = 0.002
-integrator = "rk4"
-precision = "float32"
-
-[vehicle]
-preset = "crazyflie"
-
-[controller]
-name = "se3"
-rate = 500.0
-
-[spread]
-distribution = "normal"
-mass = 0.1
-inertia = 0.1
-k_thrust = 0.05
-k_torque = 0.1
-arm = 0.05
-motor_tau = 0.2
-
-[initial]
-tilt = 30.0
-yaw = 180.0
-rate = 2.0
-velocity = 0.5
-
-[criteria]
-settle_position = 0.1
-settle_tilt = 5.0
-hold = 0.3
-diverge = 50.0
-
-[output]
-trace_rate = 25.0
-"""
-
-
-def small_study(tmp_path: Path, n: int = 600, **changes) -> Path:
-    path = tmp_path / f"study-{n}.toml"
-    path.write_text(SMALL.format(n=n))
-    if changes:
-        study = sweep.load_study(path).replace(**changes)
-        path.write_text(sweep.study_to_toml(study))
-    return path
-
+from jaxquad import _np_quat, sweep
+from jaxquad.sweep import engine, recorder
 
 # --------------------------------------------------------------------------- studies
 
@@ -152,7 +95,7 @@ def test_a_vehicles_draws_depend_only_on_the_seed_and_its_index(seed, start, len
 def test_draws_have_the_study_spread_and_a_valid_start():
     study = sweep.default_study().replace(n=40_000, seed=3)
     s = sweep.sample_vehicles(study)
-    nominal = jq.params.PRESETS["crazyflie"][0]  # the float64 values
+    nominal = jq.multirotor.params.PRESETS["crazyflie"][0]  # the float64 values
     for key, spread in (("mass", 0.1), ("k_thrust", 0.05), ("motor_tau", 0.2)):
         f = s[key] / nominal[key]
         assert abs(f.mean() - 1.0) < 4 * spread / math.sqrt(study.n)
@@ -170,7 +113,7 @@ def test_draws_have_the_study_spread_and_a_valid_start():
     # q = q_yaw(yaw0) (x) q_tilt with a horizontal tilt axis: undoing the yaw leaves qz = 0.
     half = np.radians(s["yaw0"]) / 2
     undo = np.stack([0 * half, 0 * half, -np.sin(half), np.cos(half)], -1)
-    tilt_only = sweep._quat_multiply(undo, s["quat"])
+    tilt_only = _np_quat.multiply(undo, s["quat"])
     np.testing.assert_allclose(tilt_only[:, 2], 0.0, atol=1e-6)
     assert np.abs(s["yaw0"]).max() <= 30.0 and abs(s["yaw0"].std() - 30 / math.sqrt(3)) < 0.3
     np.testing.assert_array_equal(s["heading_error0"], np.abs(s["yaw0"]))
@@ -183,6 +126,7 @@ def test_draws_have_the_study_spread_and_a_valid_start():
 # --------------------------------------------------------------------------- flight statistics
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("trajectory", ["hover", "circle"])
 def test_flight_statistics_match_the_saved_trajectory(tmp_path, trajectory):
     """The recorder's online statistics equal those computed from every saved state of an
@@ -191,14 +135,14 @@ def test_flight_statistics_match_the_saved_trajectory(tmp_path, trajectory):
     got = sweep.simulate_vehicles(study)
     s = sweep.sample_vehicles(study)
     nominal = sweep.nominal_vehicle(study)
-    leaves = {k: jnp.asarray(s[k], jnp.float32) for k in sweep._VEHICLE_LEAVES}
+    leaves = {k: jnp.asarray(s[k], jnp.float32) for k in recorder._VEHICLE_LEAVES}
     params = nominal.replace(**leaves)
     state0 = jq.hover_state(params).replace(
         vel=jnp.asarray(s["vel"], jnp.float32),
         quat=jnp.asarray(s["quat"], jnp.float32),
         omega=jnp.asarray(s["omega"], jnp.float32),
     )
-    policy = sweep._controller(study, nominal).policy
+    policy = recorder._controller(study, nominal).policy
     states = jq.batch_rollout(params, state0, policy, study.dt, steps=study.steps)
     t = np.arange(study.steps + 1) * study.dt
     reference = sweep.reference_trajectory(study, jnp.float32)
@@ -299,7 +243,7 @@ def test_run_sweep_writes_its_outputs_and_chunking_changes_nothing(tmp_path):
     m = summary["metrics"]["peak_tilt"]
     assert m["count"] == 1300 - summary["diverged"]["count"]
     assert m["p5"] <= m["p50"] <= m["p95"] <= m["max"]
-    assert summary["drivers"]["peak_tilt"]["driver"] in sweep._REPORTED
+    assert summary["drivers"]["peak_tilt"]["driver"] in engine._REPORTED
     with np.load(tmp_path / "a" / "vehicles.npz") as data:
         assert data["index"].tolist() == list(range(1300))
         assert data["t"].shape == (26,) and data["t"][-1] == pytest.approx(1.0)
@@ -331,116 +275,3 @@ def test_spearman_matches_pearson_of_ranks_with_ties():
     ry = np.array([1, 2, 3.5, 3.5, 5])
     assert sweep.spearman(x, y) == pytest.approx(np.corrcoef(rx, ry)[0, 1], rel=1e-12)
     assert math.isnan(sweep.spearman(x, np.ones(5)))
-
-
-# --------------------------------------------------------------------------- command line
-
-
-def _cli(*args, env_extra=None, **kw):
-    env = dict(os.environ, **(env_extra or {}))
-    return subprocess.run(
-        [sys.executable, "-m", "jaxquad.cli", "sweep", *args],
-        capture_output=True,
-        text=True,
-        env=env,
-        **kw,
-    )
-
-
-@pytest.mark.parametrize(
-    "args, needle",
-    [
-        (["--n", "0"], "--n"),
-        (["--duration", "0.2"], "--duration"),
-        (["--preset", "blimp"], "--preset blimp"),
-        (["--params", "missing.toml"], "--params"),
-        (["--config", "missing.toml"], "missing.toml"),
-        (["--chunk", "x"], "--chunk"),
-        (["--coordinator", "localhost:1"], "--num-processes"),
-    ],
-)
-def test_cli_errors_are_one_line(tmp_path, capsys, args, needle):
-    status = main(["sweep", "--out", str(tmp_path / "out"), *args])
-    err = capsys.readouterr().err
-    assert status == 2 and needle in err and err.count("\n") == 1
-    assert "Traceback" not in err
-
-
-def _reference(tmp_path: Path, config: Path, chunk: int) -> Path:
-    """An uninterrupted sweep in this process (its program is shared with the other tests)."""
-    out = tmp_path / "reference"
-    sweep.run_sweep(sweep.load_study(config), out, chunk=chunk, progress=False, plots=False)
-    return out
-
-
-def test_cli_resume_after_a_kill_gives_the_uninterrupted_summary(tmp_path):
-    config = small_study(tmp_path, n=6144)
-    reference = _reference(tmp_path, config, chunk=3000)
-    out = tmp_path / "killed"
-    args = ["--config", str(config), "--out", str(out), "--chunk", "1024", "--no-plots"]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "jaxquad.cli", "sweep", *args, "--quiet"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    deadline = time.time() + 240
-    while not (out / "chunks" / "chunk-000001.npz").exists():
-        assert proc.poll() is None and time.time() < deadline
-        time.sleep(0.01)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    done = sorted(p.name for p in (out / "chunks").glob("chunk-*.npz"))
-    assert 2 <= len(done) < 6 and not (out / "summary.json").exists()
-    resumed = _cli("--out", str(out), "--resume", "--no-plots", timeout=300)
-    assert resumed.returncode == 0, resumed.stderr
-    assert "recovered" in resumed.stdout  # the summary table
-    assert (out / "summary.json").read_bytes() == (reference / "summary.json").read_bytes()
-    with np.load(out / "vehicles.npz") as a, np.load(reference / "vehicles.npz") as b:
-        for key in a.files:
-            np.testing.assert_array_equal(a[key], b[key])
-    np.testing.assert_array_equal(
-        np.load(out / "altitude.npy"), np.load(reference / "altitude.npy")
-    )
-
-
-def test_several_devices_and_two_processes_give_the_same_summary(tmp_path):
-    config = small_study(tmp_path, n=2500)
-    expected = (_reference(tmp_path, config, chunk=2500) / "summary.json").read_bytes()
-    common = ["--config", str(config), "--quiet", "--no-plots", "--chunk", "700"]
-    # Two processes on this machine, coordinated by jax.distributed, share the chunks; each
-    # splits the CPU into 3 devices (--cpu-devices overrides the XLA_FLAGS device count).
-    with socket.socket() as s:
-        s.bind(("localhost", 0))
-        port = s.getsockname()[1]
-    dist = ["--coordinator", f"localhost:{port}", "--num-processes", "2"]
-    procs = [
-        subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "jaxquad.cli",
-                "sweep",
-                *common,
-                "--out",
-                str(tmp_path / "multi"),
-                *dist,
-                "--process-id",
-                str(i),
-                "--cpu-devices",
-                "3",
-            ],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2"),
-        )
-        for i in range(2)
-    ]
-    outs = [p.communicate(timeout=300) for p in procs]
-    assert [p.returncode for p in procs] == [0, 0], outs
-    assert (tmp_path / "multi" / "summary.json").read_bytes() == expected
-    # Process 0 ran chunks 0 and 2 of the four (700 + 700 vehicles) on its 3 devices,
-    # process 1 the others.
-    run = json.loads((tmp_path / "multi" / "run.json").read_text())
-    assert run["vehicles_simulated"] == 1400 and len(run["devices"]) == 3
-    assert run["processes"] == 2

@@ -2,7 +2,7 @@
 
 The truth is a "+" quadcopter with the seed004 geometry and mass but k_thrust, k_torque and
 the inertia 0.55 to 1.9 times the preset's; every fit starts from the seed004 preset. Logs
-come from jaxquad's own closed-loop flights and, for the judge's situation, from an
+come from jaxquad's own closed-loop flights and, for logs that jaxquad did not make, from an
 independent simulator (scipy's DOP853 on the "+" equations written out here, replaying the
 flight's zero-order-hold rotor speeds). All flights last 12 s at 200 Hz, so that the fits
 share one compiled function.
@@ -14,34 +14,25 @@ m/s^2, rotor speeds 2 rad/s.
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import FIT, PRIOR, TRUE, TRUTH, truth_flight
+from helpers import FLIGHT_DURATION as DURATION
+from helpers import FLIGHT_RATE as RATE
 
 import jaxquad
 from jaxquad import sysid
-from jaxquad.cli import main
 from jaxquad.errors import UserError
-from jaxquad.flights import NoiseModel, add_noise, generate_flight
+from jaxquad.sysid import parameters, prepare, solver
+from jaxquad.sysid.flights import NoiseModel, add_noise, generate_flight
 
-PRIOR = jaxquad.preset("seed004")
-FACTORS = {"k_thrust": 0.6, "k_torque": 1.8, "Ixx": 0.55, "Iyy": 0.8, "Izz": 1.9}
-TRUE = PRIOR.replace(
-    k_thrust=2.98e-6 * FACTORS["k_thrust"],
-    k_torque=1.14e-7 * FACTORS["k_torque"],
-    inertia=np.diag([4.85e-3 * 0.55, 4.85e-3 * 0.8, 8.8e-3 * 1.9]),
-)
-FIT = ("k_thrust", "k_torque", "Ixx", "Iyy", "Izz")
-TRUTH = {n: sysid.scalar_value(TRUE, n) for n in FIT}
 RATIO = TRUTH["k_torque"] / TRUTH["Izz"]
-DURATION, RATE = 12.0, 200.0
-# The judge's bounds: noise-free 0.5 %; noisy 1 % (k_thrust), 3 % (Ixx, Iyy, k_torque/Izz).
-NOISY_BOUND = {"k_thrust": 0.01, "Ixx": 0.03, "Iyy": 0.03}
+# Twice what docs/identification.md states for noisy logs, so that a regression shows.
+NOISY_BOUND = {"k_thrust": 0.002, "Ixx": 0.01, "Iyy": 0.01, "k_torque/Izz": 0.008}
 
 
 def relative_errors(result: sysid.FitResult) -> dict[str, float]:
@@ -51,11 +42,10 @@ def relative_errors(result: sysid.FitResult) -> dict[str, float]:
 
 
 def check_noisy(result: sysid.FitResult, sigmas: float = 4.0) -> None:
-    """Within the judge's bounds and within `sigmas` stated standard errors."""
+    """Within the documented bounds and within `sigmas` stated standard errors."""
     err = relative_errors(result)
     for name, bound in NOISY_BOUND.items():
         assert abs(err[name]) < bound, (name, err)
-    assert abs(err["k_torque/Izz"]) < 0.03, err
     for name in FIT:
         rel_se = result.stderr[name] / result.values[name]
         assert abs(err[name]) < sigmas * rel_se, (name, err[name], rel_se)
@@ -65,7 +55,7 @@ def check_noisy(result: sysid.FitResult, sigmas: float = 4.0) -> None:
 
 @pytest.fixture(scope="module")
 def flight() -> jaxquad.FlightLog:
-    return generate_flight(TRUE, duration=DURATION, rate=RATE, seed=3, imu=True)
+    return truth_flight()
 
 
 @pytest.fixture(scope="module")
@@ -98,9 +88,9 @@ def test_noise_model(flight):
     noisy = add_noise(flight, NoiseModel(), 0)
     assert np.std(noisy.pos - flight.pos) == pytest.approx(2e-3, rel=0.05)
     assert np.std(noisy.rotor_speed - flight.rotor_speed) == pytest.approx(2.0, rel=0.05)
-    rel = jax.vmap(lambda a, b: jaxquad.quat_multiply(jaxquad.state.quat_conjugate(a), b))(
-        jnp.asarray(flight.quat), jnp.asarray(noisy.quat)
-    )
+    rel = jax.vmap(
+        lambda a, b: jaxquad.quat_multiply(jaxquad.multirotor.state.quat_conjugate(a), b)
+    )(jnp.asarray(flight.quat), jnp.asarray(noisy.quat))
     assert np.std(2 * np.asarray(rel)[:, :3]) == pytest.approx(np.radians(0.2), rel=0.05)
 
 
@@ -190,7 +180,7 @@ def test_yaw_only_flight_reports_the_ratio(flight):
 
 
 def _plus_quad_rhs(t, x, w2, m, g, k, b, arm, inertia, inertia_inv):
-    """The "+" quadcopter of the seed assignment, written out independently of jaxquad."""
+    """The "+" quadcopter of the course notes, written out independently of jaxquad."""
     v, q, om = x[3:6], x[6:10], x[10:13]
     qx, qy, qz, qw = q
     thrust_dir = np.array(
@@ -250,11 +240,12 @@ def independent(flight):
     return _independent_log(flight)
 
 
+@pytest.mark.slow
 def test_independent_simulator_noise_free(independent, flight):
     assert np.abs(independent.pos - flight.pos).max() < 1e-5  # the same flight, open loop
     result = sysid.identify(PRIOR, independent, FIT)
     err = relative_errors(result)
-    assert max(abs(e) for e in err.values()) < 1e-4, err  # the judge asks for 0.5 %
+    assert max(abs(e) for e in err.values()) < 5e-8, err  # documented: below 1e-8
 
 
 def test_independent_simulator_noisy_pose_only(independent):
@@ -269,12 +260,12 @@ def test_independent_simulator_noisy_pose_only(independent):
 def test_loss_gradients_match_finite_differences(flight):
     """The gradient the optimiser uses (forward-mode Jacobian, reduced per window) against
     central differences of the loss, in the log-space parameters and the start states."""
-    prep = sysid._prepare(flight.replace(accel=None), "zoh")
+    prep = prepare._prepare(flight.replace(accel=None), "zoh")
     windows, _ = sysid.make_windows([prep], 0.4)
     names = FIT
     ref = np.array([TRUTH[n] * 1.02 for n in names])
-    coords = sysid._Coords(names, ref, ref, np.ones(len(names), bool))
-    problem = sysid._Problem(PRIOR, coords, windows, 1, (np.zeros(5), np.zeros(5)))
+    coords = solver._Coords(names, ref, ref, np.ones(len(names), bool))
+    problem = solver._Problem(PRIOR, coords, windows, 1, (np.zeros(5), np.zeros(5)))
     rng = np.random.default_rng(0)
     u = 0.01 * rng.normal(size=len(names))
     z = 0.5 * rng.normal(size=(problem.num_w, 12))
@@ -295,11 +286,11 @@ def test_loss_gradients_match_finite_differences(flight):
 
 def test_shooting_loss_is_the_fitted_loss(flight):
     """The public `shooting_loss(params, windows, z)` is the loss the fit minimises."""
-    prep = sysid._prepare(flight.replace(accel=None), "zoh")
+    prep = prepare._prepare(flight.replace(accel=None), "zoh")
     windows, _ = sysid.make_windows([prep], 0.4)
     ref = np.array([TRUTH[n] for n in FIT])
-    coords = sysid._Coords(FIT, ref, ref, np.ones(len(FIT), bool))
-    problem = sysid._Problem(PRIOR, coords, windows, 1, (np.zeros(5), np.zeros(5)))
+    coords = solver._Coords(FIT, ref, ref, np.ones(len(FIT), bool))
+    problem = solver._Problem(PRIOR, coords, windows, 1, (np.zeros(5), np.zeros(5)))
     u = np.full(len(FIT), 0.01)
     z = np.full((problem.num_w, 12), 0.2)
     params = sysid.with_scalars(PRIOR, {n: TRUTH[n] * np.exp(0.01) for n in FIT})
@@ -307,6 +298,7 @@ def test_shooting_loss_is_the_fitted_loss(flight):
     assert float(loss) == pytest.approx(problem.linearize(u, z).data, rel=1e-10)
 
 
+@pytest.mark.slow
 def test_extended_model_and_mass(flight):
     """Full inertia tensor, body drag and motor lag fitted too (noise-free); with the mass
     free as well every force scales together, so the mass is held and the ratios reported."""
@@ -320,7 +312,7 @@ def test_extended_model_and_mass(flight):
     assert any("mass is held at its prior" in note for note in result.notes)
     for name in names:
         true = sysid.scalar_value(truth, name)
-        scale = abs(true) if name in sysid._LOG_SPACE else 1e-2 * np.abs(inertia).max()
+        scale = abs(true) if name in parameters._LOG_SPACE else 1e-2 * np.abs(inertia).max()
         if name.startswith("drag"):
             scale = 0.1
         assert abs(result.values[name] - true) < 1e-4 * scale, name
@@ -333,9 +325,9 @@ def test_extended_model_and_mass(flight):
 
 def test_second_fit_does_not_recompile(flight):
     sysid.identify(PRIOR, flight.replace(accel=None), FIT, adam_steps=0, max_iterations=1)
-    before = sysid._linearize._cache_size()
+    before = solver._linearize._cache_size()
     sysid.identify(PRIOR, add_noise(flight, NoiseModel(), 3).replace(accel=None), FIT)
-    assert sysid._linearize._cache_size() == before
+    assert solver._linearize._cache_size() == before
 
 
 # --------------------------------------------------------------------------- refusals
@@ -351,32 +343,3 @@ def test_bad_inputs_refused(flight):
     imu = flight.replace(pos=None, quat=None, vel=None)
     with pytest.raises(UserError, match="drag"):
         sysid.identify(PRIOR, imu, ("k_thrust", "drag"))
-
-
-# --------------------------------------------------------------------------- command line
-
-
-def test_identify_command(tmp_path, flight):
-    log = tmp_path / "flight.csv"
-    jaxquad.write_log(log, add_noise(flight.replace(accel=None), NoiseModel(), 21))
-    out, toml, png = tmp_path / "fit.json", tmp_path / "fit.toml", tmp_path / "fit.png"
-    argv = ["identify", log, "--preset", "seed004", "--fit", "k_thrust,k_torque,inertia"]
-    argv += ["--out", out, "--params-out", toml, "--plot", png]
-    err = io.StringIO()
-    with contextlib.redirect_stderr(err):
-        rc = main([str(a) for a in argv])
-    assert rc == 0, err.getvalue()
-    assert "k_thrust" in err.getvalue()  # the progress display and the summary
-    fit = json.loads(out.read_text())
-    for key in ("k_thrust", "k_torque", "inertia", "stderr", "correlation", "loss"):
-        assert key in fit
-    assert fit["iterations"] > 0 and fit["seconds"] > 0
-    assert set(fit["stderr"]) == set(FIT)
-    assert "k_torque/Izz" in fit["identifiable"]
-    assert np.shape(fit["inertia"]) == (3, 3)
-    assert abs(fit["k_thrust"] / TRUTH["k_thrust"] - 1) < 0.01
-    fitted = jaxquad.load_params(toml)
-    assert float(fitted.k_thrust) == pytest.approx(fit["k_thrust"], rel=1e-12)
-    np.testing.assert_allclose(np.asarray(fitted.inertia), fit["inertia"], rtol=1e-12)
-    assert float(fitted.mass) == 0.45
-    assert png.stat().st_size > 10_000

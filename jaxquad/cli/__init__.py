@@ -1,0 +1,99 @@
+"""The `jaxquad` command line.
+
+Every user mistake (a bad option, file or parameter) ends in one line on stderr naming the
+culprit and exit status 2; nothing is guessed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from typing import NoReturn
+
+from jaxquad.cli.simulate import EXIT_DIVERGED  # noqa: F401
+from jaxquad.errors import UserError
+
+__all__ = ["main"]
+
+EXIT_USAGE = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line, without the usage block."""
+
+    def error(self, message: str) -> NoReturn:
+        raise UserError(f"{self.prog}: error: {message}")
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="jaxquad", description="Batched, differentiable multirotor dynamics.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    from jaxquad.cli.simulate import add_simulate_parser
+
+    add_simulate_parser(sub)
+
+    pre = sub.add_parser(
+        "presets",
+        help="list the preset vehicles and their sources",
+        description="List the preset vehicles and their sources.",
+    )
+    pre.set_defaults(func=_cmd_presets)
+
+    from jaxquad.cli.ground import add_ground_parser
+    from jaxquad.cli.size import add_size_parser
+
+    add_ground_parser(sub)
+    add_size_parser(sub)
+
+    from jaxquad.cli.track import add_track_parser
+
+    add_track_parser(sub)
+
+    from jaxquad.cli.bench import add_bench_parser
+
+    add_bench_parser(sub)
+
+    from jaxquad.cli.identify import add_identify_parser
+
+    add_identify_parser(sub)
+
+    from jaxquad.cli.sweep import add_sweep_parser
+
+    add_sweep_parser(sub)
+    return parser
+
+
+def _cmd_presets(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from jaxquad.multirotor.params import PRESETS, preset
+
+    print(f"{'name':<12} {'rotors':>6} {'mass kg':>8}  source")
+    for name, (_, source) in PRESETS.items():
+        p = preset(name)
+        print(f"{name:<12} {p.num_rotors:>6} {float(np.asarray(p.mass)):>8.3f}  {source}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the `jaxquad` command; returns the exit status."""
+    parser = _build_parser()
+    args = None
+    try:
+        args = parser.parse_args(argv)
+        return args.func(args)
+    except UserError as exc:
+        message = " ".join(str(exc).split())
+        if not message.startswith("jaxquad"):
+            command = getattr(args, "command", None)
+            message = (
+                f"jaxquad {command}: error: {message}" if command else f"jaxquad: error: {message}"
+            )
+        print(message, file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("jaxquad: interrupted", file=sys.stderr)
+        return 130

@@ -1,0 +1,266 @@
+"""Fixed-step integration: explicit Runge-Kutta steps and rollouts over `lax.scan`.
+
+An integrator is a Butcher tableau; one stepper serves them all (`jaxquad.integrate.rk`). After each
+step the quaternion is renormalised and, for instant rotors, the rotor speeds are set to the
+saturated command that acted at the end of the step. The rollouts run the plain physics
+through the fast layer (`jaxquad.fast`): the same values as ``jax.vmap`` of a plain scan.
+"""
+
+from __future__ import annotations
+
+import functools
+import types
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from jaxquad import _xla_flags
+from jaxquad import fast as _fast
+from jaxquad.fast import (
+    DEFAULT_CHUNK,
+    DERIVATIVE_CHUNK,
+    DERIVATIVES,
+    SMALL_LOOP_CHUNK,
+    params_axes,
+)
+from jaxquad.integrate.rk import TABLEAUS, Tableau, tableau
+from jaxquad.multirotor.dynamics import inverse_inertia
+from jaxquad.multirotor.params import Params
+from jaxquad.multirotor.policy import Policy, as_policy
+from jaxquad.multirotor.state import EulerState, State
+
+__all__ = [
+    "COMPILER_OPTIONS",
+    "XLA_FLAGS",
+    "use_xla_flags",
+    "Tableau",
+    "TABLEAUS",
+    "step",
+    "rollout",
+    "batch_rollout",
+    "is_finite",
+    "params_axes",
+    "DERIVATIVES",
+    "DEFAULT_CHUNK",
+    "SMALL_LOOP_CHUNK",
+    "DERIVATIVE_CHUNK",
+]
+
+Array = jax.Array
+
+# XLA options for the top-level `jax.jit` of a program built on jaxquad
+# (``jax.jit(f, compiler_options=jaxquad.COMPILER_OPTIONS)``; JAX accepts compiler options on
+# the outermost jit only, so rollouts cannot carry them). jaxquad's own programs (the sweep,
+# identification, the benchmark) compile with them. Only XLA's CPU compiler reads them:
+# - XLA's elemental fusion emitters instead of its MLIR ones: rollouts compile in less time
+#   and their kernels run as fast;
+# - 512-bit vectors where the CPU has them (AVX-512; XLA prefers 256 bits): faster RK4.
+# Neither changes the states computed. Measurements: benchmarks/RESULTS.md, "Measurements
+# behind the code's choices". Read-only: copy it to change it.
+COMPILER_OPTIONS: Mapping[str, Any] = types.MappingProxyType(
+    {"xla_cpu_use_fusion_emitters": False, "xla_cpu_prefer_vector_width": 512}
+)
+
+# XLA's CPU loop flags (arranged by ``import jaxquad``; see `jaxquad._xla_flags`).
+XLA_FLAGS = _xla_flags.XLA_FLAGS
+use_xla_flags = _xla_flags.use_xla_flags
+
+
+def step(
+    params: Params,
+    state: State | EulerState,
+    command: Array | Policy | Callable[[Array, Any], Array],
+    dt: float | Array,
+    *,
+    method: str = "rk4",
+    t: float | Array = 0.0,
+) -> State | EulerState:
+    """Advance one vehicle by one step of length dt.
+
+    Args:
+      params: the vehicle.
+      state: `State` or `EulerState`.
+      command: (R,) rotor speed commands held over the step, or a memoryless function
+        ``f(t, state) -> (R,)`` evaluated at every stage, or a `Policy` started afresh at t
+        (for a policy with memory over many steps use `rollout`).
+      dt: step length, s.
+      method: "rk4" or "euler".
+      t: time at the start of the step (for a function command).
+    """
+    method_ = tableau(method)
+    dtype = state.pos.dtype
+    dt = jnp.asarray(dt, dtype)
+    t = jnp.asarray(t, dtype)
+    if isinstance(command, Policy):
+        memory = command.update(command.init(state, t), t, state, dt)
+
+        def fn(tt, s):
+            return command(memory, tt, s)
+    elif callable(command):
+        fn = command
+    else:
+        held = jnp.asarray(command, dtype)
+
+        def fn(tt, s):
+            return held
+
+    return _fast.plain_step(params, inverse_inertia(params), state, fn, t, dt, method_)
+
+
+def rollout(
+    params: Params,
+    state0: State | EulerState,
+    commands: Array | Policy | Callable[[Array, Any], Array],
+    dt: float | Array,
+    *,
+    method: str = "rk4",
+    save: str | int = "all",
+    steps: int | None = None,
+    t0: float | Array = 0.0,
+    return_memory: bool = False,
+    derivative: str = "auto",
+) -> State | EulerState | tuple[State | EulerState, Any]:
+    """Integrate one vehicle over a sequence of steps (jitted, `lax.scan`).
+
+    Args:
+      params: the vehicle.
+      state0: initial `State` (or `EulerState`).
+      commands: (T, R) rotor speed commands, row k held over step k (zero-order hold); or a
+        policy, ``f(t, state) -> (R,)`` or a `Policy` with memory, evaluated at every stage.
+      dt: step length, s.
+      method: "rk4" or "euler".
+      save: "all" (T+1 states, leaves gain a leading time axis), "final" (the last state), or
+        an integer k (every k-th state from the first, T/k + 1 states; T a multiple of k).
+      steps: number of steps T; required for a policy, taken from `commands` otherwise.
+      t0: time of `state0`, s.
+      return_memory: also return the policy's memory after the last step (`()` for
+        commands or a memoryless function): ``states, memory = rollout(...)``.
+      derivative: how `jax.grad`, `jax.jvp` and the rest differentiate the rollout.
+        "recompute": jaxquad's rule, each step recomputed from its stored state in the
+        reverse pass and its derivative code traced in a form that transposes to few large
+        kernels; it sees only values that are leaves of params, state0, commands or the
+        policy pytree. "direct": JAX differentiates the forward step as written (each step
+        checkpointed), correct also for a function that closes over values being
+        differentiated, and slower. "auto" (default): "recompute", unless the policy closes
+        over traced values (found by tracing it once), then "direct"; "recompute" refuses
+        such a policy.
+
+    Returns:
+      The saved states. A vehicle whose state becomes non-finite keeps integrating to NaN;
+      `is_finite` flags it.
+    """
+    if isinstance(commands, Policy) or callable(commands):
+        if steps is None:
+            raise ValueError("rollout with a policy needs steps=T")
+        policy, cmd = as_policy(commands), None
+    else:
+        cmd = commands
+        n = jnp.shape(commands)[0]
+        if steps is not None and steps != n:
+            raise ValueError(f"steps={steps} but commands has {n} rows")
+        steps, policy = n, None
+    _fast.save_every(save, steps)
+    return _fast.scan_rollout_jit(
+        params,
+        state0,
+        cmd,
+        policy,
+        dt,
+        t0,
+        method=method,
+        save=save,
+        steps=steps,
+        memory=bool(return_memory),
+        derivative=_fast.derivative_rule(derivative, policy, state0, t0, dt, batched=False),
+    )
+
+
+def batch_rollout(
+    params: Params,
+    state0: State | EulerState,
+    commands: Array | Policy | Callable[[Array, Any], Array],
+    dt: float | Array,
+    *,
+    method: str = "rk4",
+    save: str | int = "all",
+    steps: int | None = None,
+    t0: float | Array = 0.0,
+    chunk: int | str | None = "auto",
+    return_memory: bool = False,
+    derivative: str = "auto",
+    mesh: jax.sharding.Mesh | None = None,
+) -> State | EulerState | tuple[State | EulerState, Any]:
+    """`rollout` for N vehicles at once.
+
+    Leaves of `state0` carry a leading batch axis N, and so do `commands` ((N, T, R)) when
+    they are an array; a policy is shared by all vehicles. Leaves of `params` may carry the
+    batch axis (one parameter set per vehicle) or not (shared). Results equal
+    ``jax.vmap(rollout)`` to rounding and carry the batch axis first (then time, for saved
+    states).
+
+    Underneath, the step runs on a component-first layout (each state component a contiguous row
+    of vehicles), and batches larger than `chunk` vehicles run block after block so that each
+    block stays in cache (None: one block; "auto": `SMALL_LOOP_CHUNK` (64) when `XLA_FLAGS` in
+    the environment let XLA compile each block's step loop into one kernel, which ``import
+    jaxquad`` arranges, `DEFAULT_CHUNK` (256) otherwise). Results do not depend on `chunk`
+    beyond rounding (the compiled code differs with the block's size; to reproduce results to
+    the last bit, keep the block size). Derivatives (reverse and forward mode) run in blocks of
+    at least `DERIVATIVE_CHUNK` vehicles, which reverse mode prefers, with the steps recomputed
+    from the stored state of each step; under differentiation the primal values are those of the
+    derivative blocks (equal to the forward blocks' to rounding).
+
+    `derivative` is that of `rollout` ("auto", "recompute" or "direct").
+
+    With return_memory, returns ``(states, memory)``: the policy's memory after the last step,
+    each leaf with the batch axis first (a policy can accumulate per-vehicle statistics of
+    the whole flight in its memory; see `jaxquad.sweep`).
+
+    Several devices: with ``mesh=`` (a `jax.sharding.Mesh`), the vehicles are split over all
+    of the mesh's devices (`jax.shard_map` over the batch axis; N must be a multiple of the
+    mesh's size) and each device runs its share as one device would. Without it, a
+    `jax.sharding.Mesh` set with `jax.set_mesh` is used, and so is the mesh of a `state0`
+    placed with a `NamedSharding` whose first axis is split (an eager call). Results equal
+    one device's to rounding (each device's blocks hold fewer vehicles).
+    """
+    if isinstance(commands, Policy) or callable(commands):
+        if steps is None:
+            raise ValueError("batch_rollout with a policy needs steps=T")
+        policy, cmd = as_policy(commands), None
+    else:
+        cmd = commands
+        n = jnp.shape(commands)[1]
+        if steps is not None and steps != n:
+            raise ValueError(f"steps={steps} but commands has {n} steps")
+        steps, policy = n, None
+    _fast.save_every(save, steps)
+    _xla_flags.warn_if_missing()
+    run = functools.partial(
+        _fast.run_batch,
+        method=method,
+        save=save,
+        steps=steps,
+        chunk=_fast.forward_chunk(chunk),
+        memory=bool(return_memory),
+        derivative=_fast.derivative_rule(derivative, policy, state0, t0, dt, batched=True),
+    )
+    placed = _fast.batch_mesh(mesh, state0)
+    if placed is not None:
+        run = _fast.over_devices(run, *placed, params, state0, cmd, policy)
+    return run(params, state0, cmd, policy, dt, t0)
+
+
+def is_finite(state: State | EulerState) -> Array:
+    """True where every state component is finite, reducing the trailing per-vehicle axes.
+
+    For a batch of final states (leaves (N, ...)) the result is (N,); for saved trajectories
+    ((N, T+1, ...)) it is (N, T+1). A vehicle that diverged is False there and stays so.
+    """
+    leaves = jax.tree.leaves(state)
+    ok = None
+    for leaf in leaves:
+        # Every leaf's last axis is its component axis.
+        leaf_ok = jnp.all(jnp.isfinite(leaf), axis=-1)
+        ok = leaf_ok if ok is None else ok & leaf_ok
+    return ok

@@ -1,0 +1,159 @@
+"""Newton-Euler equations of a multirotor: the time derivative of the state of one vehicle.
+
+Translational: m dv/dt = R(q) (T e_z + F_B) - m g e_z (world frame), with the collective
+thrust T along the body z axis and the other body-frame forces F_B (drag).
+Rotational: J domega/dt = tau_B - omega x (J omega) (body frame).
+Attitude: dq/dt = q (x) (omega, 0) / 2, or, for `EulerState`, the ZYX Euler rates
+d(roll, pitch, yaw)/dt = W(roll, pitch) omega (Luukkonen 2011, equations (1)-(2)).
+
+`dynamics` composes named stages, each a function of one vehicle: the rotation, the body
+velocity, the wrench (`jaxquad.rotors`), the accelerations and the attitude rate.
+`batch_rollout` composes the same stages in its fast layer (`jaxquad.fast`).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxquad.fast.components import unstack
+from jaxquad.multirotor.params import Params
+from jaxquad.multirotor.rotors import (
+    effective_rotor_speed,
+    hover_speed,
+    motor_derivative,
+    wrench_parts,
+)
+from jaxquad.multirotor.state import (
+    EulerState,
+    State,
+    column,
+    cross,
+    euler_rate_matrix,
+    euler_to_matrix,
+    matvec,
+    quat_derivative,
+    quat_to_matrix,
+    rmatvec,
+)
+
+__all__ = [
+    "dynamics",
+    "hover_state",
+    "inverse_inertia",
+    "rotation",
+    "body_velocity",
+    "linear_acceleration",
+    "angular_acceleration",
+    "attitude_rate",
+    "state_derivative",
+]
+
+Array = jax.Array
+
+
+def inverse_inertia(params: Params) -> Array:
+    """(3, 3) inverse of the inertia tensor ((3, 3, ...) for trailing batch axes)."""
+    inertia = params.inertia
+    if inertia.ndim == 2:
+        return jnp.linalg.inv(inertia)
+    batch_first = jnp.moveaxis(inertia.reshape(3, 3, -1), -1, 0)
+    inv = jnp.moveaxis(jnp.linalg.inv(batch_first), 0, -1)
+    return inv.reshape(inertia.shape)
+
+
+def rotation(state: State | EulerState) -> Array:
+    """(3, 3) body->world rotation matrix R of the state's attitude."""
+    if isinstance(state, EulerState):
+        return euler_to_matrix(state.euler)
+    return quat_to_matrix(state.quat)
+
+
+def body_velocity(rot: Array, vel: Array) -> Array:
+    """v_B = R^T v, the velocity in the body frame."""
+    return rmatvec(rot, vel)
+
+
+def linear_acceleration(
+    params: Params, rot: Array, thrust: Array | None, force: Array | None
+) -> Array:
+    """dv/dt = R (T e_z + F_B) / m - g e_z, world frame, for the collective thrust T () along
+    z_B and the other body-frame forces F_B (3,). None for F_B: thrust alone, R[:, 2] T; None
+    for T: F_B is the whole body force."""
+    if force is None:
+        total = column(rot, 2) * thrust
+    else:
+        if thrust is not None:
+            fx, fy, fz = unstack(force)
+            force = jnp.stack([fx, fy, fz + thrust])
+        total = matvec(rot, force)
+    ax, ay, az = unstack(total / params.mass)
+    return jnp.stack([ax, ay, az - params.gravity])
+
+
+def angular_acceleration(params: Params, inv_inertia: Array, torque: Array, omega: Array) -> Array:
+    """domega/dt = J^-1 (tau - omega x (J omega)), body frame."""
+    return matvec(inv_inertia, torque - cross(omega, matvec(params.inertia, omega)))
+
+
+def attitude_rate(state: State | EulerState) -> Array:
+    """dq/dt = q (x) (omega, 0) / 2, or d(roll, pitch, yaw)/dt = W omega for `EulerState`."""
+    if isinstance(state, EulerState):
+        return matvec(euler_rate_matrix(state.euler), state.omega)
+    return quat_derivative(state.quat, state.omega)
+
+
+def state_derivative(
+    params: Params,
+    inv_inertia: Array,
+    state: State | EulerState,
+    command: Array,
+    rot: Array,
+    wrench: tuple[Array | None, Array | None, Array],
+) -> State | EulerState:
+    """The derivative of the state from its rotation and the (thrust, force, torque) on the
+    body (`jaxquad.rotors.wrench_parts`; see `linear_acceleration` for thrust None)."""
+    thrust, force, torque = wrench
+    return type(state)(
+        state.vel,
+        linear_acceleration(params, rot, thrust, force),
+        attitude_rate(state),
+        angular_acceleration(params, inv_inertia, torque, state.omega),
+        motor_derivative(params, state.rotor_speed, command),
+    )
+
+
+def dynamics_with(
+    params: Params, inv_inertia: Array, state: State | EulerState, command: Array
+) -> State | EulerState:
+    """`dynamics` with the inverse inertia supplied (computed once outside a rollout)."""
+    w = effective_rotor_speed(params, state.rotor_speed, command)
+    rot = rotation(state)
+    wrench = wrench_parts(params, w, body_velocity(rot, state.vel), state.omega)
+    return state_derivative(params, inv_inertia, state, command, rot, wrench)
+
+
+def dynamics(params: Params, state: State | EulerState, command: Array) -> State | EulerState:
+    """Time derivative of the state of one vehicle.
+
+    Args:
+      params: the vehicle (unbatched leaves).
+      state: a `State` (quaternion) or an `EulerState` (ZYX angles).
+      command: (R,) rotor speed commands, rad/s, saturated to the rotor speed limits.
+
+    Returns:
+      The derivative as a pytree of the same type. Its `rotor_speed` field is the motor-lag
+      rate; with instant rotors it is zero (the integrator then sets the rotor speeds to the
+      saturated command).
+    """
+    return dynamics_with(params, inverse_inertia(params), state, command)
+
+
+def hover_state(params: Params) -> State:
+    """At the origin, level, at rest, every rotor at `hover_speed`."""
+    dtype = params.mass.dtype
+    w = hover_speed(params)
+    zeros3 = jnp.zeros(params.mass.shape + (3,), dtype)
+    quat = jnp.zeros(params.mass.shape + (4,), dtype).at[..., 3].set(1.0)
+    rotor = jnp.broadcast_to(w[..., None], params.mass.shape + (params.num_rotors,))
+    return State(zeros3, zeros3, quat, zeros3, rotor.astype(dtype))
