@@ -111,7 +111,7 @@ def _results(study: Study, sample: dict[str, np.ndarray], raw: dict[str, np.ndar
         out["altitude_lost"] = np.where(diverged, np.nan, np.maximum(0.0, -f64["min_z"]) + 0.0)
         peak = np.degrees(np.arccos(np.clip(f64["min_cos"], -1.0, 1.0)))
         out["peak_tilt"] = np.where(diverged, np.nan, peak)
-        out["saturation_time"] = f64["saturated_steps"] * study.dt
+        out["saturation_time"] = np.where(diverged, np.nan, f64["saturated_steps"] * study.dt)
         out["final_error"] = np.where(diverged, np.nan, f64["final_error"])
     if "altitude" in raw:
         out["altitude"] = np.asarray(raw["altitude"], np.float32)
