@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import time
+import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -47,13 +48,14 @@ def _chunk_path(out: Path, k: int) -> Path:
 def _read_chunk(
     path: Path, fingerprint: str, start: int, stop: int
 ) -> dict[str, np.ndarray] | None:
-    """A finished chunk's results, or None if the file is missing or not this chunk's."""
+    """A finished chunk's results, or None if the file is missing, unreadable (truncated or
+    corrupt: the chunk runs again) or not this chunk's."""
     if not path.exists():
         return None
     try:
         with np.load(path) as data:
             arrays = {k: data[k] for k in data.files}
-    except (OSError, ValueError, EOFError):
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):
         return None
     meta = (
         str(arrays.pop("fingerprint", "")),

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import small_study
+from helpers import run, small_study
 
 from jaxquad import sweep
 from jaxquad.cli import main
@@ -131,3 +131,44 @@ def test_several_devices_and_two_processes_give_the_same_summary(tmp_path):
     run = json.loads((tmp_path / "multi" / "run.json").read_text())
     assert run["vehicles_simulated"] == 1400 and len(run["devices"]) == 3
     assert run["processes"] == 2
+
+
+def test_failure_paths_are_one_line_and_lose_no_finished_chunk(tmp_path):
+    """Bad places and bad resumes are refused in one line; a resume rebuilds a truncated
+    chunk and keeps the finished ones; the results equal an uninterrupted sweep's."""
+    config = small_study(tmp_path, n=40)
+    base = ["sweep", "--config", config, "--quiet", "--no-plots"]
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "file").write_text("not a folder")
+    refused = [
+        (["--out", tmp_path / "empty", "--resume"], "holds no sweep to resume"),
+        (["--out", tmp_path / "file"], "is not a folder"),
+        (["--out", tmp_path / "x", "--chunk", "0"], "--chunk"),
+        (["--out", tmp_path / "x", "--coordinator", "h:1", "--num-processes", "2",
+          "--process-id", "2"], "--process-id 2"),
+    ]  # fmt: skip
+    for argv, needle in refused:
+        rc, _, err = run([*base, *argv])
+        assert rc == 2 and needle in err and err.count("\n") == 1, (argv, err)
+    out = tmp_path / "out"
+    assert run([*base, "--out", out, "--chunk", "16"])[0] == 0
+    want = dict(np.load(out / "vehicles.npz"))
+    chunks = sorted((out / "chunks").iterdir())
+    assert len(chunks) == 3
+    kept = {c.name: c.stat().st_mtime_ns for c in chunks[1:]}
+    chunks[0].write_bytes(chunks[0].read_bytes()[:100])  # truncated
+    for name in ("vehicles.npz", "summary.json"):
+        (out / name).unlink()
+    other = small_study(tmp_path, n=48)
+    rc, _, err = run(["sweep", "--config", other, "--quiet", "--no-plots", "--out", out,
+                      "--resume"])  # fmt: skip
+    assert rc == 2 and "study differs" in err and err.count("\n") == 1
+    rc, _, err = run([*base, "--out", out, "--resume", "--chunk", "8"])
+    assert rc == 2 and "--chunk 16" in err
+    rc, _, err = run([*base, "--out", out, "--resume"])
+    assert rc == 0, err
+    assert {c.name: c.stat().st_mtime_ns for c in sorted((out / "chunks").iterdir())[1:]} == kept
+    got = dict(np.load(out / "vehicles.npz"))
+    assert got.keys() == want.keys()
+    for key in want:
+        np.testing.assert_array_equal(got[key], want[key], err_msg=key)
