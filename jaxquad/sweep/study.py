@@ -191,6 +191,9 @@ def study_to_dict(study: Study) -> dict[str, Any]:
     return out
 
 
+_MAX_STEPS = 1e8  # steps per vehicle: beyond it a study is a typo, not a flight
+
+
 def study_from_dict(values: Mapping[str, Any], source: str | None = None) -> Study:
     """Validate flat study field values (see `Study`) and build the study."""
     d = Study()
@@ -201,6 +204,11 @@ def study_from_dict(values: Mapping[str, Any], source: str | None = None) -> Stu
     dt = _number(get["dt"], "dt", source, strict=True)
     if dt > duration:
         raise UserError(f"{_at(source, 'dt')}: longer than duration ({dt:g} > {duration:g})")
+    if not duration / dt <= _MAX_STEPS:
+        raise UserError(
+            f"{_at(source, 'dt')}: {dt:g} s makes more than {_MAX_STEPS:.0e} steps of "
+            f"duration {duration:g} s"
+        )
     steps = round(duration / dt)
     if abs(steps * dt - duration) > 1e-9 * duration:
         raise UserError(f"{_at(source, 'duration')}: not a whole number of steps of dt {dt:g}")
