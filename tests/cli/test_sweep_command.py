@@ -92,7 +92,8 @@ def test_cli_resume_after_a_kill_gives_the_uninterrupted_summary(tmp_path):
 @pytest.mark.multiprocess
 def test_several_devices_and_two_processes_give_the_same_summary(tmp_path):
     config = small_study(tmp_path, n=2500)
-    expected = (_reference(tmp_path, config, chunk=2500) / "summary.json").read_bytes()
+    reference = _reference(tmp_path, config, chunk=2500)
+    expected = (reference / "summary.json").read_bytes()
     common = ["--config", str(config), "--quiet", "--no-plots", "--chunk", "700"]
     # Two processes on this machine, coordinated by jax.distributed, share the chunks; each
     # splits the CPU into 3 devices (--cpu-devices overrides the XLA_FLAGS device count).
@@ -126,6 +127,11 @@ def test_several_devices_and_two_processes_give_the_same_summary(tmp_path):
     outs = [p.communicate(timeout=300) for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
     assert (tmp_path / "multi" / "summary.json").read_bytes() == expected
+    # Every vehicle's results too, to the last bit.
+    want, got = np.load(reference / "vehicles.npz"), np.load(tmp_path / "multi" / "vehicles.npz")
+    assert sorted(got.files) == sorted(want.files)
+    for key in want.files:
+        np.testing.assert_array_equal(got[key], want[key], err_msg=key)
     # Process 0 ran chunks 0 and 2 of the four (700 + 700 vehicles) on its 3 devices,
     # process 1 the others.
     run = json.loads((tmp_path / "multi" / "run.json").read_text())
