@@ -16,19 +16,20 @@ def _tree_max_abs(tree):
 
 
 @pytest.mark.parametrize("name", PRESETS)
-def test_hover_is_a_fixed_point(name):
-    p = jq.preset(name)
+def test_hover_is_a_fixed_point(name, precision):
+    p = jq.preset(name, dtype=precision.dtype)
     s = jq.hover_state(p)
     d = jq.dynamics(p, s, s.rotor_speed)
-    assert _tree_max_abs(d) < 1e-12
+    assert d.vel.dtype == precision.dtype
+    assert _tree_max_abs(d) < precision.tol(1e-12, 1e-5)
     # ... and stays one over a second of flight, also in the Euler form.
     states = jq.rollout(p, s, jnp.tile(s.rotor_speed, (1000, 1)), 1e-3, save="final")
-    np.testing.assert_allclose(states.pos, 0.0, atol=1e-10)
-    np.testing.assert_allclose(states.quat, [0, 0, 0, 1], atol=1e-12)
+    np.testing.assert_allclose(states.pos, 0.0, atol=precision.tol(1e-10, 1e-5))
+    np.testing.assert_allclose(states.quat, [0, 0, 0, 1], atol=precision.tol(1e-12, 1e-6))
     euler = jq.rollout(
         p, jq.to_euler_state(s), jnp.tile(s.rotor_speed, (1000, 1)), 1e-3, save="final"
     )
-    np.testing.assert_allclose(euler.pos, 0.0, atol=1e-10)
+    np.testing.assert_allclose(euler.pos, 0.0, atol=precision.tol(1e-10, 1e-5))
 
 
 @pytest.mark.parametrize("name", PRESETS)
@@ -56,48 +57,54 @@ def test_plus_layout_gives_the_seed_torques():
     )
 
 
-def test_free_fall_matches_closed_form():
-    p = jq.preset("seed004")
-    v0 = jnp.array([1.0, -0.5, 3.0])
+def test_free_fall_matches_closed_form(precision):
+    p = jq.preset("seed004", dtype=precision.dtype)
+    v0 = jnp.array([1.0, -0.5, 3.0], precision.dtype)
     s0 = jq.hover_state(p).replace(vel=v0, rotor_speed=jnp.zeros(4))
     t = 1.5
-    states = jq.rollout(p, s0, jnp.zeros((1500, 4)), 1e-3, save="final")
-    expected = np.asarray(v0) * t + 0.5 * np.array([0, 0, -9.81]) * t**2
-    np.testing.assert_allclose(states.pos, expected, atol=1e-10)
-    np.testing.assert_allclose(states.vel, np.asarray(v0) + [0, 0, -9.81 * t], atol=1e-10)
+    states = jq.rollout(p, s0, jnp.zeros((1500, 4), precision.dtype), 1e-3, save="final")
+    assert states.pos.dtype == precision.dtype
+    expected = np.asarray(v0, np.float64) * t + 0.5 * np.array([0, 0, -9.81]) * t**2
+    # float32: each step's rounding (about eps |pos|) adds up over the 1500 steps.
+    np.testing.assert_allclose(states.pos, expected, atol=precision.tol(1e-10, 3e-4))
+    v = np.asarray(v0, np.float64) + [0, 0, -9.81 * t]
+    np.testing.assert_allclose(states.vel, v, atol=precision.tol(1e-10, 3e-4))
 
 
-def test_vertical_climb_matches_closed_form():
-    p = jq.preset("seed004")
+def test_vertical_climb_matches_closed_form(precision):
+    p = jq.preset("seed004", dtype=precision.dtype)
     w = 650.0
-    s0 = jq.hover_state(p).replace(rotor_speed=jnp.full(4, w))
-    states = jq.rollout(p, s0, jnp.full((2000, 4), w), 1e-3)
+    s0 = jq.hover_state(p).replace(rotor_speed=jnp.full(4, w, precision.dtype))
+    states = jq.rollout(p, s0, jnp.full((2000, 4), w, precision.dtype), 1e-3)
     t = np.arange(2001) * 1e-3
     a = 4 * 2.98e-6 * w**2 / 0.45 - 9.81
-    np.testing.assert_allclose(states.pos[:, 2], 0.5 * a * t**2, atol=1e-10)
-    np.testing.assert_allclose(states.pos[:, :2], 0.0, atol=1e-12)
+    z = 0.5 * a * t**2
+    np.testing.assert_allclose(states.pos[:, 2], z, atol=precision.tol(1e-10, 3e-4))
+    np.testing.assert_allclose(states.pos[:, :2], 0.0, atol=precision.tol(1e-12, 1e-7))
 
 
-def test_vertical_climb_with_linear_drag_matches_closed_form():
-    p = jq.preset("luukkonen")
+def test_vertical_climb_with_linear_drag_matches_closed_form(precision):
+    p = jq.preset("luukkonen", dtype=precision.dtype)
     w = 650.0
-    s0 = jq.hover_state(p).replace(rotor_speed=jnp.full(4, w))
-    states = jq.rollout(p, s0, jnp.full((2000, 4), w), 1e-3)
+    s0 = jq.hover_state(p).replace(rotor_speed=jnp.full(4, w, precision.dtype))
+    states = jq.rollout(p, s0, jnp.full((2000, 4), w, precision.dtype), 1e-3)
     t = np.arange(2001) * 1e-3
     a = 4 * 2.980e-6 * w**2 / 0.468 - 9.81
     c = 0.25 / 0.468
     z = (a / c) * (t - (1 - np.exp(-c * t)) / c)
-    np.testing.assert_allclose(states.pos[:, 2], z, atol=1e-9)
+    np.testing.assert_allclose(states.pos[:, 2], z, atol=precision.tol(1e-9, 2e-5))
 
 
-def test_motor_lag_is_first_order():
-    p = jq.preset("crazyflie")
+def test_motor_lag_is_first_order(precision):
+    p = jq.preset("crazyflie", dtype=precision.dtype)
     w0, w1, tau = 1500.0, 2000.0, 0.072
-    s0 = jq.hover_state(p).replace(rotor_speed=jnp.full(4, w0))
-    states = jq.rollout(p, s0, jnp.full((300, 4), w1), 1e-3)
+    s0 = jq.hover_state(p).replace(rotor_speed=jnp.full(4, w0, precision.dtype))
+    states = jq.rollout(p, s0, jnp.full((300, 4), w1, precision.dtype), 1e-3)
     t = np.arange(301) * 1e-3
     np.testing.assert_allclose(
-        states.rotor_speed[:, 0], w1 + (w0 - w1) * np.exp(-t / tau), rtol=1e-10
+        states.rotor_speed[:, 0],
+        w1 + (w0 - w1) * np.exp(-t / tau),
+        rtol=precision.tol(1e-10, 1e-6),
     )
 
 
