@@ -88,10 +88,12 @@ def _close(a, b, rtol):
 @pytest.mark.parametrize(
     "on", [tuple(i == j for j in range(5)) for i in range(5)] + [(False,) * 5, (True,) * 5]
 )
-def test_fast_dynamics_equals_vmap_of_dynamics_for_every_term(on):
+def test_fast_dynamics_equals_vmap_of_dynamics_for_every_term(on, precision):
     """The fast composition of the stages (barriers, component-first layout) on a block of
-    vehicles equals `jq.dynamics` of each vehicle, for all 32 combinations of terms."""
+    vehicles equals `jq.dynamics` of each vehicle, each term alone, none and all, in float64
+    and in float32 (to the rounding of a different order of operations)."""
     params = _vehicle(Terms(**dict(zip(TERM_NAMES, on, strict=True))))
+    assert params.mass.dtype == precision.dtype
     n = 5
     for euler in (False, True):
         states = _states(params, n, seed=sum(on), euler=euler)
@@ -104,7 +106,8 @@ def test_fast_dynamics_equals_vmap_of_dynamics_for_every_term(on):
             jax.tree.map(lambda x: x.T, states),
             commands.T,
         )
-        _close(jax.tree.map(lambda x: x.T, got), want, 1e-12)
+        assert got.vel.dtype == precision.dtype
+        _close(jax.tree.map(lambda x: x.T, got), want, precision.tol(1e-12, 2e-5))
 
 
 @pytest.mark.slow
