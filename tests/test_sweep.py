@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 import jaxquad as jq
 from jaxquad import _np_quat, sweep
 from jaxquad.sweep import engine, recorder
+from jaxquad.sweep import run as run_module
 
 # --------------------------------------------------------------------------- studies
 
@@ -275,3 +276,29 @@ def test_spearman_matches_pearson_of_ranks_with_ties():
     ry = np.array([1, 2, 3.5, 3.5, 5])
     assert sweep.spearman(x, y) == pytest.approx(np.corrcoef(rx, ry)[0, 1], rel=1e-12)
     assert math.isnan(sweep.spearman(x, np.ones(5)))
+
+
+def test_a_sweep_killed_while_merging_is_finished_by_a_resume(tmp_path, monkeypatch):
+    """A kill between the last chunk and the end of the merge (here: while the summary is
+    computed) loses nothing: `resume` merges again and gives the uninterrupted outputs."""
+    study = sweep.load_study(small_study(tmp_path, n=40))
+    want = tmp_path / "want"
+    sweep.run_sweep(study, want, chunk=16, progress=False, plots=False)
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    got = tmp_path / "got"
+    with monkeypatch.context() as m:
+        m.setattr(run_module, "summarize", killed)
+        with pytest.raises(KeyboardInterrupt):
+            sweep.run_sweep(study, got, chunk=16, progress=False, plots=False)
+    assert len(list((got / "chunks").iterdir())) == 3 and not (got / "summary.json").exists()
+    sweep.run_sweep(study, got, chunk=16, progress=False, plots=False, resume=True)
+    assert (got / "summary.json").read_bytes() == (want / "summary.json").read_bytes()
+    a, b = np.load(got / "vehicles.npz"), np.load(want / "vehicles.npz")
+    assert sorted(a.files) == sorted(b.files)
+    for key in a.files:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    np.testing.assert_array_equal(np.load(got / "altitude.npy"), np.load(want / "altitude.npy"))
+    assert not any(p.name.startswith(".") for p in got.iterdir())  # no partial file left
