@@ -2,7 +2,7 @@
 
 What is timed is what users run: `jax.jit(batch_rollout)` on N vehicles for T steps, final
 state only, compiled apart (`lower().compile()`, from empty caches, with
-`jaxquad.COMPILER_OPTIONS`, the median of `COMPILE_REPEATS` compiles; the compile time with
+`jaxquad.COMPILER_OPTIONS`, the median of `compile_repeats` compiles; the compile time with
 XLA's default options is recorded too), then called `repeats` times with `block_until_ready`;
 the median is reported as vehicle-steps per second (N T / seconds). The JAX baselines compile
 as written and shipped (XLA's default options); their speed with jaxquad's options is recorded
@@ -46,7 +46,7 @@ from peers import (
     state_diff,
 )
 
-from jaxquad import COMPILER_OPTIONS, State, batch_rollout
+from jaxquad import COMPILER_OPTIONS, State, batch_rollout, bench
 from jaxquad.bench import (
     COMMAND_SPREAD,
     TERM_VALUES,
@@ -65,44 +65,19 @@ BASELINE_MAX_N = {"scipy": 10, "rotorpy": 1000}
 ROTORPY_MAX_STEPS = 100
 BASELINE_MAX_REPEATS = 3  # numpy, scipy, crazyflow, rotorpy
 BASELINE_BUDGET_S = 60.0
-# jaxquad's forward programs are compiled this many times (each from empty caches) and the
-# median compile time reported: one compile's time varies by up to a half between minutes.
-COMPILE_REPEATS = 3
 
 
 @dataclasses.dataclass(frozen=True)
-class BenchOptions:
-    """What `run_bench` measures. See `python benchmarks/bench.py --help` for each field."""
+class BenchOptions(bench.BenchOptions):
+    """`jaxquad bench`'s options (`jaxquad.bench.BenchOptions`) and the peers': which
+    baselines, and over how many CPU devices. See `python benchmarks/bench.py --help`."""
 
-    n: tuple[int, ...] = (1, 10, 100, 1000, 10_000, 100_000)
-    steps: int = 1000
-    dt: float = 1e-3
-    repeats: int = 5
-    methods: tuple[str, ...] = ("rk4", "euler")
-    dtypes: tuple[str, ...] = ("float32", "float64")
     baselines: tuple[str, ...] = BASELINES
-    terms: tuple[str, ...] = ("motor_lag",)
     devices: int = 1
-    grad: bool = False
-    grad_n: int = 1000
-    grad_steps: int = 500
-    chunk: int | str | None = "auto"
-    seed: int = 0
-    compile_repeats: int = COMPILE_REPEATS
 
 
-# A configuration that runs in seconds (used by the tests).
-QUICK = BenchOptions(
-    n=(2, 8),
-    steps=20,
-    repeats=2,
-    methods=("rk4",),
-    dtypes=("float32",),
-    baselines=("numpy",),
-    grad_n=8,
-    grad_steps=10,
-    compile_repeats=1,
-)
+# A configuration that runs in seconds (used by the tests): jaxquad bench's, with NumPy.
+QUICK = BenchOptions(**vars(bench.QUICK), baselines=("numpy",))
 
 
 # --------------------------------------------------------------------------- the run

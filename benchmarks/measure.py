@@ -18,6 +18,9 @@ from typing import Any
 
 import jax
 
+# The timing loop and the memory account are jaxquad bench's, so both report alike.
+from jaxquad.bench import BUDGET_S, median_time, memory_bytes
+
 __all__ = [
     "BUDGET_S",
     "Compiled",
@@ -29,20 +32,6 @@ __all__ = [
     "make_row",
     "scan_body_fusions",
 ]
-
-# No new timed run starts once this much time has gone into one measurement (at least one
-# run is made): at N = 100k one run of a baseline takes up to minutes.
-BUDGET_S = 120.0
-
-
-def median_time(fn: Callable[[], Any], repeats: int, budget_s: float = BUDGET_S) -> list[float]:
-    """Wall times of up to `repeats` calls; no new call starts once `budget_s` is spent."""
-    times: list[float] = []
-    while len(times) < repeats and sum(times) < budget_s:
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return times
 
 
 def make_row(
@@ -62,22 +51,6 @@ def make_row(
         "vehicle_steps_per_s": n * steps / median,
         **extra,
     }
-
-
-def memory_bytes(compiled) -> int | None:
-    """XLA's account of a compiled program's bytes (None where the backend gives none)."""
-    try:
-        m = compiled.memory_analysis()
-    except Exception:  # noqa: BLE001  (not every backend reports it)
-        return None
-    if m is None:
-        return None
-    return int(
-        m.argument_size_in_bytes
-        + m.output_size_in_bytes
-        + m.temp_size_in_bytes
-        - m.alias_size_in_bytes
-    )
 
 
 def scan_body_fusions(hlo: str, steps: int) -> int | None:

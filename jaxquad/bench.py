@@ -116,6 +116,33 @@ def bench_state(params: jq.Params, n: int) -> jq.State:
     return jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *x.shape)), jq.hover_state(params))
 
 
+def median_time(fn: Callable[[], Any], repeats: int, budget_s: float = BUDGET_S) -> list[float]:
+    """Wall times of up to `repeats` calls; no new call starts once `budget_s` is spent."""
+    times: list[float] = []
+    while len(times) < repeats and sum(times) < budget_s:
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def memory_bytes(compiled) -> int | None:
+    """XLA's account of a compiled program's bytes: arguments, outputs and temporaries less
+    aliased bytes (None where the backend gives none)."""
+    try:
+        m = compiled.memory_analysis()
+    except Exception:  # noqa: BLE001  (not every backend reports it)
+        return None
+    if m is None:
+        return None
+    return int(
+        m.argument_size_in_bytes
+        + m.output_size_in_bytes
+        + m.temp_size_in_bytes
+        - m.alias_size_in_bytes
+    )
+
+
 def measure(fn, args, n: int, steps: int, repeats: int, compile_repeats: int = 1, **labels):
     """Compile ``jax.jit(fn, compiler_options=jaxquad.COMPILER_OPTIONS)`` for `args` from empty
     caches `compile_repeats` times, warm up, time up to `repeats` calls; a JSON-ready row."""
@@ -126,21 +153,14 @@ def measure(fn, args, n: int, steps: int, repeats: int, compile_repeats: int = 1
         compiled = jax.jit(fn, compiler_options=jq.COMPILER_OPTIONS).lower(*args).compile()
         compile_times.append(time.perf_counter() - start)
     jax.block_until_ready(compiled(*args))
-    times: list[float] = []
-    while len(times) < repeats and sum(times) < BUDGET_S:
-        start = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - start)
-    try:
-        m = compiled.memory_analysis()
-        size = m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
-        memory = (size - m.alias_size_in_bytes) / n
-    except Exception:  # noqa: BLE001  (not every backend reports it)
-        memory = None
+    times = median_time(lambda: jax.block_until_ready(compiled(*args)), repeats)
+    size = memory_bytes(compiled)
     median = statistics.median(times)
     row = dict(labels, n=n, steps=steps, repeats=len(times), times_s=times, median_s=median)
     row.update(vehicle_steps_per_s=n * steps / median, compile_s=statistics.median(compile_times))
-    row.update(compile_times_s=compile_times, memory_bytes_per_vehicle=memory)
+    row.update(
+        compile_times_s=compile_times, memory_bytes_per_vehicle=None if size is None else size / n
+    )
     return row
 
 

@@ -109,6 +109,23 @@ def step(
     return _fast.plain_step(params, inverse_inertia(params), state, fn, t, dt, method_)
 
 
+def _policy_or_commands(name: str, commands: Any, steps: int | None, save: Any, time_axis: int):
+    """(policy, command array, steps) of a rollout's `commands` argument, checked against
+    `steps` and `save` before tracing."""
+    if isinstance(commands, Policy) or callable(commands):
+        if steps is None:
+            raise ValueError(f"{name} with a policy needs steps=T")
+        policy, cmd = as_policy(commands), None
+    else:
+        cmd = commands
+        n = jnp.shape(commands)[time_axis]
+        if steps is not None and steps != n:
+            raise ValueError(f"steps={steps} but commands has {n} steps along axis {time_axis}")
+        steps, policy = n, None
+    _fast.save_every(save, steps)
+    return policy, cmd, steps
+
+
 def rollout(
     params: Params,
     state0: State | EulerState,
@@ -151,17 +168,7 @@ def rollout(
       The saved states. A vehicle whose state becomes non-finite keeps integrating to NaN;
       `is_finite` flags it.
     """
-    if isinstance(commands, Policy) or callable(commands):
-        if steps is None:
-            raise ValueError("rollout with a policy needs steps=T")
-        policy, cmd = as_policy(commands), None
-    else:
-        cmd = commands
-        n = jnp.shape(commands)[0]
-        if steps is not None and steps != n:
-            raise ValueError(f"steps={steps} but commands has {n} rows")
-        steps, policy = n, None
-    _fast.save_every(save, steps)
+    policy, cmd, steps = _policy_or_commands("rollout", commands, steps, save, time_axis=0)
     return _fast.scan_rollout_jit(
         params,
         state0,
@@ -224,17 +231,7 @@ def batch_rollout(
     placed with a `NamedSharding` whose first axis is split (an eager call). Results equal
     one device's to rounding (each device's blocks hold fewer vehicles).
     """
-    if isinstance(commands, Policy) or callable(commands):
-        if steps is None:
-            raise ValueError("batch_rollout with a policy needs steps=T")
-        policy, cmd = as_policy(commands), None
-    else:
-        cmd = commands
-        n = jnp.shape(commands)[1]
-        if steps is not None and steps != n:
-            raise ValueError(f"steps={steps} but commands has {n} steps")
-        steps, policy = n, None
-    _fast.save_every(save, steps)
+    policy, cmd, steps = _policy_or_commands("batch_rollout", commands, steps, save, time_axis=1)
     _xla_flags.warn_if_missing()
     run = functools.partial(
         _fast.run_batch,
