@@ -178,3 +178,56 @@ def test_failure_paths_are_one_line_and_lose_no_finished_chunk(tmp_path):
     assert got.keys() == want.keys()
     for key in want:
         np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+
+
+@pytest.mark.slow
+@pytest.mark.multiprocess
+def test_a_killed_process_of_a_two_process_sweep_is_finished_by_a_resume(tmp_path):
+    """Process 1 is killed after its first chunk (its second never runs); process 0 is
+    stopped while it waits for it; a one-process --resume runs only the missing chunk and
+    gives the uninterrupted results."""
+    config = small_study(tmp_path, n=4000)
+    reference = _reference(tmp_path, config, chunk=1000)
+    out = tmp_path / "multi"
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "jaxquad.cli", "sweep", "--config", str(config), "--quiet",
+             "--no-plots", "--chunk", "1000", "--out", str(out), "--coordinator",
+             f"localhost:{port}", "--num-processes", "2", "--process-id", str(i)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        for i in range(2)
+    ]  # fmt: skip
+    chunk = out / "chunks" / "chunk-{:06d}.npz"
+    deadline = time.time() + 240
+    try:
+        while not Path(str(chunk).format(1)).exists():
+            assert procs[1].poll() is None and time.time() < deadline
+            time.sleep(0.005)
+        procs[1].send_signal(signal.SIGKILL)
+        procs[1].wait()
+        # Process 0 finishes its own chunks (0 and 2), then waits for chunk 3.
+        while not Path(str(chunk).format(2)).exists():
+            assert time.time() < deadline
+            time.sleep(0.01)
+        time.sleep(0.5)
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+    assert not Path(str(chunk).format(3)).exists() and not (out / "summary.json").exists()
+    kept = {k: Path(str(chunk).format(k)).stat().st_mtime_ns for k in range(3)}
+    resumed = _cli("--out", str(out), "--resume", "--no-plots", "--quiet", timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    assert {k: Path(str(chunk).format(k)).stat().st_mtime_ns for k in range(3)} == kept
+    assert (out / "summary.json").read_bytes() == (reference / "summary.json").read_bytes()
+    with np.load(out / "vehicles.npz") as a, np.load(reference / "vehicles.npz") as b:
+        assert sorted(a.files) == sorted(b.files)
+        for key in b.files:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    run_info = json.loads((out / "run.json").read_text())
+    assert run_info["vehicles_simulated"] == 1000 and run_info["processes"] == 1
