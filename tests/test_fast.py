@@ -119,11 +119,13 @@ def test_fast_dynamics_equals_vmap_of_dynamics_for_every_term(on, precision):
         (Terms(True, True, True, True, True), 6, False, True),  # every term, six rotors
     ],
 )
-def test_batch_rollout_equals_vmap_of_the_plain_scan(terms, rotors, euler, gradient):
+def test_batch_rollout_equals_vmap_of_the_plain_scan(terms, rotors, euler, gradient, precision):
     """batch_rollout (blocks, padding, packed or plain step) gives the final states of a plain
-    RK4 scan of `jq.dynamics`, vehicle by vehicle; its gradient with respect to the mass and
-    the initial state (jaxquad's derivative rule) matches central differences."""
+    RK4 scan of `jq.dynamics`, vehicle by vehicle, in float64 and float32; its gradient with
+    respect to the mass and the initial state (jaxquad's derivative rule) matches central
+    differences (float64; float32 gradients: tests/test_derivatives.py)."""
     params = _vehicle(terms, rotors)
+    assert params.mass.dtype == precision.dtype
     n, steps, dt = 11, 40, 2e-3
     s0 = _states(params, n, seed=rotors, euler=euler)
     s0 = s0.replace(omega=0.2 * s0.omega, vel=0.2 * s0.vel)
@@ -131,8 +133,9 @@ def test_batch_rollout_equals_vmap_of_the_plain_scan(terms, rotors, euler, gradi
     want = jax.vmap(_plain_rollout, in_axes=(None, 0, 0, None))(params, s0, commands, dt)
     for chunk in (None, 4):
         got = jq.batch_rollout(params, s0, commands, dt, save="final", chunk=chunk)
-        _close(got, want, 1e-11)
-    if not gradient:
+        assert got.pos.dtype == precision.dtype
+        _close(got, want, precision.tol(1e-11, 2e-5))
+    if not (gradient and precision.x64):
         return
 
     @jax.jit
@@ -160,9 +163,10 @@ def test_batch_rollout_equals_vmap_of_the_plain_scan(terms, rotors, euler, gradi
     )
 
 
-def test_closed_loop_batch_equals_vmap_of_the_plain_loop():
+def test_closed_loop_batch_equals_vmap_of_the_plain_loop(precision):
     """A policy evaluated at every stage (PD with lag compensation) on the packed step: the
-    states of a plain loop over `jq.dynamics` with the policy called at each stage."""
+    states of a plain loop over `jq.dynamics` with the policy called at each stage, in float64
+    and float32."""
     params = jq.preset("crazyflie")
     policy = jq.make_pd_hover(params)
     n, steps, dt = 6, 50, 2e-3
@@ -197,7 +201,8 @@ def test_closed_loop_batch_equals_vmap_of_the_plain_loop():
 
     want = jax.vmap(plain)(s0)
     got = jq.batch_rollout(params, s0, policy, dt, steps=steps, save="final")
-    _close(got, want, 1e-10)
+    assert got.pos.dtype == precision.dtype
+    _close(got, want, precision.tol(1e-10, 2e-5))
 
 
 @pytest.mark.slow

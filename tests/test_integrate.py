@@ -216,8 +216,12 @@ def test_policy_memory_is_carried_through_the_scan():
 
 
 @pytest.mark.slow
-def test_batch_rollout_equals_vmap_of_rollout():
+def test_batch_rollout_equals_vmap_of_rollout(precision):
+    """In float64 and float32: the fast batch equals jax.vmap of single rollouts, blocks
+    change nothing, shared parameters and policies broadcast."""
     p = jq.preset("crazyflie")
+    assert p.mass.dtype == precision.dtype
+    tight, same = precision.tol(1e-12, 2e-6), precision.tol(1e-13, 1e-6)
     n = 5
     rng = np.random.default_rng(2)
     batched = p.replace(
@@ -233,20 +237,18 @@ def test_batch_rollout_equals_vmap_of_rollout():
     ref = jax.vmap(lambda pp, s, c: jq.rollout(pp, s, c, 1e-3), in_axes=(axes, 0, 0))(
         batched, s0, commands
     )
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12), got, ref)
-    assert got.pos.shape == (n, 151, 3)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=tight, atol=tight), got, ref)
+    assert got.pos.shape == (n, 151, 3) and got.pos.dtype == precision.dtype
     # Each vehicle equals its own single rollout.
     one_params = p.replace(
         mass=batched.mass[3], k_thrust=batched.k_thrust[3], inertia=batched.inertia[3]
     )
     one = jq.rollout(one_params, jax.tree.map(lambda x: x[3], s0), commands[3], 1e-3)
-    np.testing.assert_allclose(got.pos[3], one.pos, rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(got.pos[3], one.pos, rtol=tight, atol=same)
     # Running the batch in blocks (the last one padded) changes nothing.
     for chunk in (2, 3):
         blocked = jq.batch_rollout(batched, s0, commands, 1e-3, chunk=chunk)
-        jax.tree.map(
-            lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=1e-13), blocked, got
-        )
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=same), blocked, got)
     # Shared parameters broadcast; a policy is shared too.
     shared = jq.batch_rollout(p, s0, commands, 1e-3, save="final")
     assert shared.pos.shape == (n, 3)
@@ -256,9 +258,9 @@ def test_batch_rollout_equals_vmap_of_rollout():
     ref = jax.vmap(
         lambda pp, s: jq.rollout(pp, s, policy, 1e-3, steps=50, save="final"), in_axes=(axes, 0)
     )(batched, s0)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-13), pol, ref)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=tight, atol=same), pol, ref)
     blocked = jq.batch_rollout(batched, s0, policy, 1e-3, steps=50, save="final", chunk=2)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=1e-13), blocked, pol)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=same), blocked, pol)
 
 
 @pytest.mark.slow
