@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxquad.fast.derivative import with_derivatives_of
-from jaxquad.fast.policy import BatchLastPolicy
+from jaxquad.fast.policy import BatchLastPolicy, BatchLastWind
 from jaxquad.fast.scan import LANES, params_axes, scan_rollout, wrench_depends_on_state
 from jaxquad.multirotor.params import Params, leaf_ndims
 
@@ -28,7 +28,20 @@ def to_batch_last(params: Params) -> Params:
 
 
 def block_rollout(
-    params, state0, commands, policy, dt, t0, *, method, save, steps, memory, derivative, rule
+    params,
+    state0,
+    commands,
+    policy,
+    dt,
+    t0,
+    wind=None,
+    *,
+    method,
+    save,
+    steps,
+    memory,
+    derivative,
+    rule,
 ):
     """One block of vehicles in the component-first layout (leading batch axis in and out).
     derivative: the block is traced for its derivatives (see `run_batch`); rule: the
@@ -48,6 +61,7 @@ def block_rollout(
         policy,
         dt,
         t0,
+        None if wind is None else BatchLastWind.of(wind),
         method=method,
         save=save,
         steps=steps,
@@ -75,19 +89,32 @@ DERIVATIVE_CHUNK = 4096
     jax.jit, static_argnames=("method", "save", "steps", "chunk", "memory", "derivative")
 )
 def run_batch(
-    params, state0, commands, policy, dt, t0, *, method, save, steps, chunk, memory, derivative
+    params,
+    state0,
+    commands,
+    policy,
+    dt,
+    t0,
+    wind=None,
+    *,
+    method,
+    save,
+    steps,
+    chunk,
+    memory,
+    derivative,
 ):
     run = functools.partial(
         blocked_rollout, method=method, save=save, steps=steps, memory=memory, rule=derivative
     )
     if derivative == "direct":
-        return run(params, state0, commands, policy, dt, t0, chunk=chunk)
+        return run(params, state0, commands, policy, dt, t0, wind, chunk=chunk)
     # The forward blocks are never differentiated themselves, so they may read the inputs
     # in place (see blocked_rollout); derivatives run on blocks of their own.
     forward = functools.partial(run, chunk=chunk, in_place=True)
     derivative_chunk = None if chunk is None else max(chunk, DERIVATIVE_CHUNK)
     derivative = functools.partial(run, chunk=derivative_chunk, derivative=True)
-    return with_derivatives_of(forward, derivative)(params, state0, commands, policy, dt, t0)
+    return with_derivatives_of(forward, derivative)(params, state0, commands, policy, dt, t0, wind)
 
 
 def blocked_rollout(
@@ -97,6 +124,7 @@ def blocked_rollout(
     policy,
     dt,
     t0,
+    wind=None,
     *,
     method,
     save,
@@ -129,11 +157,27 @@ def blocked_rollout(
     n = jax.tree.leaves(state0)[0].shape[0]
     axes = params_axes(params)
     batched = {k: getattr(params, k) for k in leaf_ndims() if getattr(axes, k) == 0}
-    inputs = (batched, state0, None if commands is None else jnp.asarray(commands))
+    # The wind's leaves with a batch axis are cut into blocks with the vehicles.
+    wind_leaves, wind_tree = jax.tree.flatten(wind)
+    wind_batched = [a == 0 for a in _wind_axes(wind)]
+    per_vehicle_wind = [x for x, b in zip(wind_leaves, wind_batched, strict=True) if b]
+    inputs = (
+        batched,
+        state0,
+        None if commands is None else jnp.asarray(commands),
+        per_vehicle_wind,
+    )
 
     def one_block(block):
-        leaves, state, cmd = block
-        return run(params.replace(**leaves, terms=params.terms), state, cmd, policy, dt, t0)
+        leaves, state, cmd, wind_block = block
+        it = iter(wind_block)
+        wind_of = jax.tree.unflatten(
+            wind_tree,
+            [next(it) if b else x for x, b in zip(wind_leaves, wind_batched, strict=True)],
+        )
+        return run(
+            params.replace(**leaves, terms=params.terms), state, cmd, policy, dt, t0, wind_of
+        )
 
     def padded(x, width):  # copies of the last vehicle up to `width`
         return jnp.concatenate([x, jnp.repeat(x[-1:], width - n, axis=0)]) if width > n else x
@@ -144,7 +188,7 @@ def blocked_rollout(
         # compiles faster (benchmarks/RESULTS.md).
         width = -(-n // LANES) * LANES
         if chunk is None or n < LANES // 2 or width == n or width > chunk:
-            return run(params, state0, commands, policy, dt, t0)
+            return run(params, state0, commands, policy, dt, t0, wind)
         out = one_block(jax.tree.map(lambda x: padded(x, width), inputs))
         return jax.tree.map(lambda x: x[:n], out)
 
@@ -175,3 +219,12 @@ def blocked_rollout(
 
     out = jax.lax.map(one_block, jax.tree.map(split, inputs))
     return jax.tree.map(lambda x: x.reshape((blocks * chunk,) + x.shape[2:])[:n], out)
+
+
+def _wind_axes(wind) -> list:
+    """0 or None for each leaf of a wind model (none for calm air)."""
+    if wind is None:
+        return []
+    from jaxquad.wind import wind_axes
+
+    return jax.tree.leaves(wind_axes(wind), is_leaf=lambda x: x is None)

@@ -22,14 +22,24 @@ DERIVATIVES = ("auto", "recompute", "direct")
 
 
 def derivative_rule(
-    derivative: str, policy: Policy | None, state0: Any, t0: Any, dt: Any, batched: bool
+    derivative: str,
+    policy: Policy | None,
+    state0: Any,
+    t0: Any,
+    dt: Any,
+    batched: bool,
+    wind: Any = None,
 ) -> str:
     """The derivative strategy of a rollout: "recompute" (jaxquad's rule, see `rollout`) or
-    "direct"; "auto" is "direct" only for a policy that closes over traced values (which a
-    custom rule cannot see), found by tracing the policy once for one vehicle."""
+    "direct"; "auto" is "direct" only for a policy (or a wind function) that closes over
+    traced values (which a custom rule cannot see), found by tracing it once for one
+    vehicle."""
     if derivative not in DERIVATIVES:
         raise ValueError(f"derivative must be one of {', '.join(DERIVATIVES)}, got {derivative!r}")
-    if policy is None:  # commands: nothing to close over
+    from jaxquad.wind import WindField
+
+    field = wind if isinstance(wind, WindField) else None
+    if policy is None and field is None:  # commands, a wind model: nothing to close over
         return "recompute" if derivative == "auto" else derivative
     if derivative == "direct":
         return derivative
@@ -37,8 +47,11 @@ def derivative_rule(
     dtype = one.pos.dtype
 
     def run(policy, state, t, h):
+        air = () if field is None else field((), t, state.pos)
+        if policy is None:
+            return air
         memory = policy.update(policy.init(state, t), t, state, h)
-        return policy(memory, t, state)
+        return policy(memory, t, state), air
 
     _, hoisted = jax.closure_convert(
         run, policy, one, jnp.asarray(t0, dtype), jnp.asarray(dt, dtype)

@@ -39,7 +39,7 @@ def batch_mesh(mesh: Any, state0: Any) -> tuple[Any, tuple[str, ...]] | None:
     return sharding.mesh, axes
 
 
-def over_devices(run, mesh, axes, params, state0, commands, policy):
+def over_devices(run, mesh, axes, params, state0, commands, policy, wind=None):
     """`run` under `jax.shard_map`: batched leaves split over `axes`, the rest replicated."""
     from jax.sharding import PartitionSpec
 
@@ -56,15 +56,32 @@ def over_devices(run, mesh, axes, params, state0, commands, policy):
         **{k: split if getattr(axes_of, k) == 0 else whole for k in leaf_ndims()},
         terms=params.terms,
     )
-    in_specs = (param_specs, split, whole if commands is None else split, whole, whole, whole)
+    if wind is None:
+        wind_specs = None
+    else:
+        from jaxquad.wind import wind_axes
+
+        flags = jax.tree.leaves(wind_axes(wind), is_leaf=lambda x: x is None)
+        wind_specs = jax.tree.unflatten(
+            jax.tree.structure(wind), [split if a == 0 else whole for a in flags]
+        )
+    in_specs = (
+        param_specs,
+        split,
+        whole if commands is None else split,
+        whole,
+        whole,
+        whole,
+        wind_specs,
+    )
     sharded = jax.shard_map(
         run, mesh=mesh, in_specs=in_specs, out_specs=split, axis_names=set(axes), check_vma=False
     )
 
-    def call(params, state0, commands, policy, dt, t0):
+    def call(params, state0, commands, policy, dt, t0, wind=None):
         dtype = state0.pos.dtype
         return sharded(
-            params, state0, commands, policy, jnp.asarray(dt, dtype), jnp.asarray(t0, dtype)
+            params, state0, commands, policy, jnp.asarray(dt, dtype), jnp.asarray(t0, dtype), wind
         )
 
     return call

@@ -15,8 +15,10 @@ import jax.numpy as jnp
 from jaxquad.fast.components import split_components, splitting_components, unstack
 from jaxquad.integrate.rk import Tableau, finish_step, rk_step
 from jaxquad.multirotor.dynamics import (
+    air_velocity,
     body_velocity,
     dynamics_with,
+    heights,
     rotation,
     state_derivative,
 )
@@ -31,7 +33,11 @@ _keep = jax.lax.optimization_barrier
 
 
 def fast_dynamics(
-    params: Params, inv_inertia: Array, state: State | EulerState, command: Array
+    params: Params,
+    inv_inertia: Array,
+    state: State | EulerState,
+    command: Array,
+    air: Array | None = None,
 ) -> State | EulerState:
     """`jaxquad.dynamics.dynamics_with`, composed from the same stages with optimization
     barriers around the values that several components of the derivative share (with drag:
@@ -39,30 +45,39 @@ def fast_dynamics(
     a shared value into every kernel that reads it. Thrust alone needs none: XLA computes the
     three entries of R[:, 2] and the thrust where they are used."""
     if not aerodynamic_terms(params):
-        return dynamics_with(params, inv_inertia, state, command)
+        return dynamics_with(params, inv_inertia, state, command, air)
     w = effective_rotor_speed(params, state.rotor_speed, command)
     rot = _keep(rotation(state))
-    v_body = _keep(body_velocity(rot, state.vel))
-    thrust, force, torque = wrench_parts(params, w, v_body, state.omega)
+    v_body = _keep(body_velocity(rot, air_velocity(state, air)))
+    thrust, force, torque = wrench_parts(
+        params, w, v_body, state.omega, heights(params, rot, state)
+    )
     fx, fy, fz = unstack(force)
     force, torque = _keep((jnp.stack([fx, fy, fz + thrust]), torque))  # thrust joins F_B
     return state_derivative(params, inv_inertia, state, command, rot, (None, force, torque))
 
 
 def stage_derivative(
-    params: Params, inv_inertia: Array, stage: Any, command: Array, fast: bool
+    params: Params, inv_inertia: Array, stage: Any, command: Array, air: Any, fast: bool
 ) -> Any:
     """The derivative at one stage as one jitted function, traced once for the stages of a
     step (they share their shapes) and inlined by XLA: the same kernels and values, with a
     quarter of the tracing and less lowering for RK4 (benchmarks/RESULTS.md)."""
-    return stage_derivative_jit(params, inv_inertia, stage, command, fast, splitting_components())
+    return stage_derivative_jit(
+        params, inv_inertia, stage, command, air, fast, splitting_components()
+    )
 
 
-@functools.partial(jax.jit, static_argnums=(4, 5))
-def stage_derivative_jit(params, inv_inertia, stage, command, fast, split):
+@functools.partial(jax.jit, static_argnums=(5, 6))
+def stage_derivative_jit(params, inv_inertia, stage, command, air, fast, split):
     # `split` keys the trace: code traced within `split_components` differs.
     with split_components() if split else contextlib.nullcontext():
-        return (fast_dynamics if fast else dynamics_with)(params, inv_inertia, stage, command)
+        return (fast_dynamics if fast else dynamics_with)(params, inv_inertia, stage, command, air)
+
+
+def no_air(t: Any, stage: Any) -> None:
+    """The air velocity in calm air (None: drag acts on the vehicle's own velocity)."""
+    return None
 
 
 def plain_step(
@@ -73,12 +88,15 @@ def plain_step(
     t: Array,
     dt: Array,
     method: Tableau,
+    air_fn: Callable[[Array, Any], Any] = no_air,
 ) -> State | EulerState:
-    """One step of the state pytree (one vehicle, or a block in the component-first layout)."""
+    """One step of the state pytree (one vehicle, or a block in the component-first layout);
+    air_fn(t, stage): the air velocity at a stage (`jaxquad.wind`)."""
 
     def field(tt, stage):
         command = command_fn(tt, stage)
-        return stage_derivative(params, inv_inertia, stage, command, False), command
+        air = air_fn(tt, stage)
+        return stage_derivative(params, inv_inertia, stage, command, air, False), command
 
     new, command = rk_step(field, state, t, dt, method)
     return finish_step(params, new, command)
@@ -117,6 +135,7 @@ def packed_step(
     dt: Array,
     method: Tableau,
     per_stage: bool,
+    air_fn: Callable[[Array, Any], Any] = no_air,
 ) -> Array:
     """`plain_step` on a packed component-first state x ((components, N)), for batches: the
     same arithmetic in the same order, with each stage's state, command and derivative one
@@ -129,7 +148,8 @@ def packed_step(
         command = command_fn(tt, stage)
         if per_stage:
             command = _keep(command)
-        return pack(stage_derivative(params, inv_inertia, stage, command, True)), command
+        air = air_fn(tt, stage)
+        return pack(stage_derivative(params, inv_inertia, stage, command, air, True)), command
 
     new, command = rk_step(field, x, t, dt, method, between=_keep)
     return pack(finish_step(params, unpack(new, like), command))

@@ -112,3 +112,51 @@ class BatchLastPolicy(Policy):
             for x, s in zip(flat, self.shared, strict=True)
         ]
         return jax.tree.unflatten(tree, wide)
+
+
+@pytree_dataclass
+class BatchLastWind:
+    """A wind model of one vehicle (`jaxquad.wind`) applied to the component-first layout.
+
+    batched: for each leaf of the model, whether it carries the vehicles (on its last axis).
+    A model with no batched leaf is the same for every vehicle: its memory (turbulence
+    filters) is then computed once for the block and only its value at each vehicle's
+    position is per vehicle.
+    """
+
+    wind: Any
+    batched: tuple[bool, ...] = static_field()
+
+    @classmethod
+    def of(cls, wind: Any) -> BatchLastWind:
+        """The wrapper of a batch-first model (`jaxquad.wind.wind_axes` finds its batched
+        leaves), with the batched leaves moved to the last axis."""
+        from jaxquad.wind import wind_axes
+
+        axes = jax.tree.leaves(wind_axes(wind), is_leaf=lambda x: x is None)
+        leaves, tree = jax.tree.flatten(wind)
+        flags = tuple(a == 0 for a in axes)
+        moved = [jnp.moveaxis(x, 0, -1) if b else x for x, b in zip(leaves, flags, strict=True)]
+        return cls(jax.tree.unflatten(tree, moved), flags)
+
+    def _axes(self):
+        tree = jax.tree.structure(self.wind)
+        return jax.tree.unflatten(tree, [-1 if b else None for b in self.batched])
+
+    def init(self, t0):
+        if not any(self.batched):
+            return self.wind.init(t0)
+        return jax.vmap(lambda w: w.init(t0), in_axes=(self._axes(),), out_axes=-1)(self.wind)
+
+    def update(self, memory, k, t, dt):
+        if not any(self.batched):
+            return self.wind.update(memory, k, t, dt)
+        return jax.vmap(
+            lambda w, m: w.update(m, k, t, dt), in_axes=(self._axes(), -1), out_axes=-1
+        )(self.wind, memory)
+
+    def __call__(self, memory, t, pos):
+        memory_axis = -1 if any(self.batched) else None
+        return jax.vmap(
+            lambda w, m, p: w(m, t, p), in_axes=(self._axes(), memory_axis, -1), out_axes=-1
+        )(self.wind, memory, pos)

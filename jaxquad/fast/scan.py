@@ -11,7 +11,7 @@ import numpy as np
 
 from jaxquad import _xla_flags
 from jaxquad.fast.derivative import differentiated_by_split, per_rotor, widen
-from jaxquad.fast.dynamics import pack, packable, packed_step, plain_step, unpack
+from jaxquad.fast.dynamics import no_air, pack, packable, packed_step, plain_step, unpack
 from jaxquad.integrate.rk import _same, tableau
 from jaxquad.multirotor.dynamics import (
     inverse_inertia,
@@ -50,6 +50,7 @@ def scan_rollout(
     policy: Policy | None,
     dt: Array,
     t0: Array,
+    wind: Any = None,
     *,
     method: str,
     save: str | int,
@@ -59,8 +60,9 @@ def scan_rollout(
     packed: bool = False,
     vehicles: int | None = None,
 ) -> Any:
-    """The rollout's scan. vehicles: the batch width when every leaf carries the vehicles on
-    its last axis (`block_rollout`; None for one vehicle)."""
+    """The rollout's scan. wind: a `jaxquad.wind` model or None (calm air); its memory is
+    carried beside the policy's. vehicles: the batch width when every leaf carries the
+    vehicles on its last axis (`block_rollout`; None for one vehicle)."""
     method_ = tableau(method)
     every = save_every(save, steps)
     inv_inertia = inverse_inertia(params)
@@ -72,50 +74,79 @@ def scan_rollout(
         like = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state0)
         to_carry, from_carry = pack, lambda x: unpack(x, like)
 
-        def advance(params, inv_inertia, state, fn, t, dt):
+        def advance(params, inv_inertia, state, fn, t, dt, air_fn):
             per_stage = policy is not None  # an array command is the same at every stage
-            return packed_step(params, inv_inertia, state, like, fn, t, dt, method_, per_stage)
+            return packed_step(
+                params, inv_inertia, state, like, fn, t, dt, method_, per_stage, air_fn
+            )
     else:
         to_carry = from_carry = _same
 
-        def advance(params, inv_inertia, state, fn, t, dt):
-            return plain_step(params, inv_inertia, state, fn, t, dt, method_)
+        def advance(params, inv_inertia, state, fn, t, dt, air_fn):
+            return plain_step(params, inv_inertia, state, fn, t, dt, method_, air_fn)
 
-    def advance_derivative(params, inv_inertia, state, fn, t, dt):
+    def advance_derivative(params, inv_inertia, state, fn, t, dt, air_fn):
         # Every parameter as wide as the block: the derivative of a step with respect to a
         # shared parameter then sums over the vehicles once, where each use of a (..., 1)
         # parameter would transpose to a sum of its own.
         if vehicles is not None:
             params, inv_inertia = jax.tree.map(lambda x: widen(x, vehicles), (params, inv_inertia))
             params = per_rotor(params)
-        return advance(params, inv_inertia, state, fn, t, dt)
+        return advance(params, inv_inertia, state, fn, t, dt, air_fn)
+
+    def through_air(advance):
+        # The wind's memory is read at every stage and advanced after the step.
+        def advance_in(params, inv_inertia, wind, state, wind_memory, fn, k, t, dt):
+            if wind is None:
+                return advance(params, inv_inertia, state, fn, t, dt, no_air), wind_memory
+
+            def air_fn(tt, stage):
+                return wind(wind_memory, tt, stage.pos)
+
+            new = advance(params, inv_inertia, state, fn, t, dt, air_fn)
+            return new, wind.update(wind_memory, k, t, dt)
+
+        return advance_in
+
+    wind_memory0 = () if wind is None else wind.init(t0)
 
     # Every value a step uses is an argument (see `differentiated_by_split`).
     if policy is not None:
         memory0 = policy.init(state0, t0)
-        carry0 = (to_carry(state0), memory0)
+        carry0 = (to_carry(state0), memory0, wind_memory0)
 
         def step_with(advance):
-            def step_of(params, inv_inertia, policy, dt, t0, carry, k):
-                state, memory = carry
+            advance_in = through_air(advance)
+
+            def step_of(params, inv_inertia, policy, wind, dt, t0, carry, k):
+                state, memory, air_memory = carry
                 t = t0 + k.astype(dtype) * dt
                 memory = policy.update(memory, t, from_carry(state), dt)
                 fn = lambda tt, s: policy(memory, tt, s)  # noqa: E731
-                return advance(params, inv_inertia, state, fn, t, dt), memory
+                state, air_memory = advance_in(
+                    params, inv_inertia, wind, state, air_memory, fn, k, t, dt
+                )
+                return state, memory, air_memory
 
             return step_of
 
         xs = jnp.arange(steps)
     else:
-        carry0 = (to_carry(state0), ())
+        carry0 = (to_carry(state0), (), wind_memory0)
         commands = jnp.asarray(commands, dtype)
 
         def step_with(advance):
-            def step_of(params, inv_inertia, policy, dt, t0, carry, inputs):
-                state, memory = carry
+            advance_in = through_air(advance)
+
+            def step_of(params, inv_inertia, policy, wind, dt, t0, carry, inputs):
+                state, memory, air_memory = carry
                 k, command = inputs
                 t = t0 + k.astype(dtype) * dt
-                return advance(params, inv_inertia, state, lambda tt, s: command, t, dt), memory
+                fn = lambda tt, s: command  # noqa: E731
+                state, air_memory = advance_in(
+                    params, inv_inertia, wind, state, air_memory, fn, k, t, dt
+                )
+                return state, memory, air_memory
 
             return step_of
 
@@ -131,14 +162,14 @@ def scan_rollout(
     one_step = jax.checkpoint(step)
 
     def one(carry, inputs):
-        return one_step(params, inv_inertia, policy, dt, t0, carry, inputs), None
+        return one_step(params, inv_inertia, policy, wind, dt, t0, carry, inputs), None
 
     def block(carry, xs_block):
         carry, _ = jax.lax.scan(one, carry, xs_block)
         return carry, from_carry(carry[0])
 
     blocks = jax.tree.map(lambda x: x.reshape((steps // every, every) + x.shape[1:]), xs)
-    (final, memory_final), saved = jax.lax.scan(block, carry0, blocks)
+    (final, memory_final, _), saved = jax.lax.scan(block, carry0, blocks)
     final = from_carry(final)
     if save == "final":
         out = final
@@ -154,9 +185,11 @@ scan_rollout_jit = jax.jit(
 
 def wrench_depends_on_state(params: Params) -> bool:
     """Whether the body wrench depends on the state (lagged rotor speeds, drag, gyroscopic
-    torque) and not on the command alone."""
+    torque, ground effect) and not on the command alone."""
     terms = params.terms
-    return terms.motor_lag or terms.drag or terms.rotor_drag or terms.gyroscopic
+    return (
+        terms.motor_lag or terms.drag or terms.rotor_drag or terms.gyroscopic or terms.ground_effect
+    )
 
 
 # Forward blocks: with each block's step loop one kernel (`XLA_FLAGS`), small blocks that

@@ -30,6 +30,7 @@ from jaxquad.multirotor.dynamics import inverse_inertia
 from jaxquad.multirotor.params import Params
 from jaxquad.multirotor.policy import Policy, as_policy
 from jaxquad.multirotor.state import EulerState, State
+from jaxquad.wind import Wind, as_wind
 
 __all__ = [
     "COMPILER_OPTIONS",
@@ -76,6 +77,7 @@ def step(
     *,
     method: str = "rk4",
     t: float | Array = 0.0,
+    wind: Wind | Array | Callable[[Array, Array], Array] | None = None,
 ) -> State | EulerState:
     """Advance one vehicle by one step of length dt.
 
@@ -88,6 +90,7 @@ def step(
       dt: step length, s.
       method: "rk4" or "euler".
       t: time at the start of the step (for a function command).
+      wind: the air's velocity (see `rollout`); a model with memory starts afresh at t.
     """
     method_ = tableau(method)
     dtype = state.pos.dtype
@@ -106,7 +109,15 @@ def step(
         def fn(tt, s):
             return held
 
-    return _fast.plain_step(params, inverse_inertia(params), state, fn, t, dt, method_)
+    air = as_wind(wind)
+    if air is None:
+        return _fast.plain_step(params, inverse_inertia(params), state, fn, t, dt, method_)
+    air_memory = air.init(t)
+
+    def air_fn(tt, s):
+        return air(air_memory, tt, s.pos)
+
+    return _fast.plain_step(params, inverse_inertia(params), state, fn, t, dt, method_, air_fn)
 
 
 def _policy_or_commands(name: str, commands: Any, steps: int | None, save: Any, time_axis: int):
@@ -138,6 +149,7 @@ def rollout(
     t0: float | Array = 0.0,
     return_memory: bool = False,
     derivative: str = "auto",
+    wind: Wind | Array | Callable[[Array, Array], Array] | None = None,
 ) -> State | EulerState | tuple[State | EulerState, Any]:
     """Integrate one vehicle over a sequence of steps (jitted, `lax.scan`).
 
@@ -169,6 +181,7 @@ def rollout(
       `is_finite` flags it.
     """
     policy, cmd, steps = _policy_or_commands("rollout", commands, steps, save, time_axis=0)
+    air = as_wind(wind)
     return _fast.scan_rollout_jit(
         params,
         state0,
@@ -176,11 +189,12 @@ def rollout(
         policy,
         dt,
         t0,
+        air,
         method=method,
         save=save,
         steps=steps,
         memory=bool(return_memory),
-        derivative=_fast.derivative_rule(derivative, policy, state0, t0, dt, batched=False),
+        derivative=_fast.derivative_rule(derivative, policy, state0, t0, dt, False, air),
     )
 
 
@@ -198,6 +212,7 @@ def batch_rollout(
     return_memory: bool = False,
     derivative: str = "auto",
     mesh: jax.sharding.Mesh | None = None,
+    wind: Wind | Array | Callable[[Array, Array], Array] | None = None,
 ) -> State | EulerState | tuple[State | EulerState, Any]:
     """`rollout` for N vehicles at once.
 
@@ -218,7 +233,10 @@ def batch_rollout(
     from the stored state of each step; under differentiation the primal values are those of the
     derivative blocks (equal to the forward blocks' to rounding).
 
-    `derivative` is that of `rollout` ("auto", "recompute" or "direct").
+    `derivative` is that of `rollout` ("auto", "recompute" or "direct"). `wind` is that of
+    `rollout`, one for every vehicle, or with a leading batch axis on its leaves (an (N, 3)
+    vector, or a model whose leaves carry N: one wind per vehicle, e.g.
+    `jaxquad.wind.Dryden.per_vehicle` for N independent turbulent fields).
 
     With return_memory, returns ``(states, memory)``: the policy's memory after the last step,
     each leaf with the batch axis first (a policy can accumulate per-vehicle statistics of
@@ -232,6 +250,7 @@ def batch_rollout(
     one device's to rounding (each device's blocks hold fewer vehicles).
     """
     policy, cmd, steps = _policy_or_commands("batch_rollout", commands, steps, save, time_axis=1)
+    air = as_wind(wind)
     _xla_flags.warn_if_missing()
     run = functools.partial(
         _fast.run_batch,
@@ -240,12 +259,12 @@ def batch_rollout(
         steps=steps,
         chunk=_fast.forward_chunk(chunk),
         memory=bool(return_memory),
-        derivative=_fast.derivative_rule(derivative, policy, state0, t0, dt, batched=True),
+        derivative=_fast.derivative_rule(derivative, policy, state0, t0, dt, True, air),
     )
     placed = _fast.batch_mesh(mesh, state0)
     if placed is not None:
-        run = _fast.over_devices(run, *placed, params, state0, cmd, policy)
-    return run(params, state0, cmd, policy, dt, t0)
+        run = _fast.over_devices(run, *placed, params, state0, cmd, policy, air)
+    return run(params, state0, cmd, policy, dt, t0, air)
 
 
 def is_finite(state: State | EulerState) -> Array:

@@ -22,6 +22,7 @@ from jaxquad.multirotor.rotors import (
     effective_rotor_speed,
     hover_speed,
     motor_derivative,
+    rotor_heights,
     wrench_parts,
 )
 from jaxquad.multirotor.state import (
@@ -43,6 +44,7 @@ __all__ = [
     "inverse_inertia",
     "rotation",
     "body_velocity",
+    "air_velocity",
     "linear_acceleration",
     "angular_acceleration",
     "attitude_rate",
@@ -123,30 +125,49 @@ def state_derivative(
     )
 
 
+def heights(params: Params, rot: Array, state: State | EulerState) -> Array | None:
+    """The rotors' heights above the ground where the ground effect is on, else None."""
+    return rotor_heights(params, rot, state.pos) if params.terms.ground_effect else None
+
+
+def air_velocity(state: State | EulerState, air: Array | None) -> Array:
+    """The velocity of the vehicle relative to the air, world frame: v - w_air (v in calm air)."""
+    return state.vel if air is None else state.vel - air
+
+
 def dynamics_with(
-    params: Params, inv_inertia: Array, state: State | EulerState, command: Array
+    params: Params,
+    inv_inertia: Array,
+    state: State | EulerState,
+    command: Array,
+    air: Array | None = None,
 ) -> State | EulerState:
     """`dynamics` with the inverse inertia supplied (computed once outside a rollout)."""
     w = effective_rotor_speed(params, state.rotor_speed, command)
     rot = rotation(state)
-    wrench = wrench_parts(params, w, body_velocity(rot, state.vel), state.omega)
+    v_body = body_velocity(rot, air_velocity(state, air))
+    wrench = wrench_parts(params, w, v_body, state.omega, heights(params, rot, state))
     return state_derivative(params, inv_inertia, state, command, rot, wrench)
 
 
-def dynamics(params: Params, state: State | EulerState, command: Array) -> State | EulerState:
+def dynamics(
+    params: Params, state: State | EulerState, command: Array, air: Array | None = None
+) -> State | EulerState:
     """Time derivative of the state of one vehicle.
 
     Args:
       params: the vehicle (unbatched leaves).
       state: a `State` (quaternion) or an `EulerState` (ZYX angles).
       command: (R,) rotor speed commands, rad/s, saturated to the rotor speed limits.
+      air: (3,) velocity of the air at the vehicle, world frame, m/s (None: calm air). Body
+        and rotor drag act on the velocity relative to the air, ``v_B - R^T air``.
 
     Returns:
       The derivative as a pytree of the same type. Its `rotor_speed` field is the motor-lag
       rate; with instant rotors it is zero (the integrator then sets the rotor speeds to the
       saturated command).
     """
-    return dynamics_with(params, inverse_inertia(params), state, command)
+    return dynamics_with(params, inverse_inertia(params), state, command, air)
 
 
 def hover_state(params: Params) -> State:

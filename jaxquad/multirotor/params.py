@@ -60,6 +60,7 @@ class Terms:
     motor_lag: bool = False
     gyroscopic: bool = False
     saturation: bool = False
+    ground_effect: bool = False
 
     def replace(self, **changes: bool) -> Terms:
         return dataclasses.replace(self, **changes)
@@ -80,6 +81,7 @@ _LEAF_NDIM: dict[str, int] = {
     "rotor_speed_min": 0,
     "rotor_speed_max": 0,
     "gravity": 0,
+    "rotor_radius": 0,
 }
 REQUIRED_KEYS = ("mass", "inertia", "rotor_positions", "rotor_directions", "k_thrust", "k_torque")
 DEFAULTS: dict[str, Any] = {
@@ -90,7 +92,10 @@ DEFAULTS: dict[str, Any] = {
     "rotor_speed_min": 0.0,
     "rotor_speed_max": math.inf,
     "gravity": 9.81,
+    "rotor_radius": 0.0,
 }
+# Keys of the parameter files that are switches, not values: key -> `Terms` field.
+SWITCH_KEYS = {"ground_effect": "ground_effect"}
 
 
 @pytree_dataclass
@@ -110,6 +115,7 @@ class Params:
       rotor_inertia: () rotor spin inertia for the gyroscopic torque, kg m^2.
       rotor_speed_min, rotor_speed_max: () command saturation, rad/s.
       gravity: () m/s^2, acting along -z of the world frame.
+      rotor_radius: () rotor radius for the ground effect, m (0: not given).
       terms: static `Terms`: which optional force terms are evaluated.
 
     Leaves may carry a leading batch axis (one parameter set per vehicle).
@@ -128,6 +134,7 @@ class Params:
     rotor_speed_min: Array
     rotor_speed_max: Array
     gravity: Array
+    rotor_radius: Array
     terms: Terms = static_field(default_factory=Terms)
 
     @property
@@ -236,11 +243,10 @@ def validate_dict(values: Mapping[str, Any], source: str | None = None) -> dict[
     """
     if not isinstance(values, Mapping):
         raise UserError(f"{source or 'parameters'}: expected a table of parameter keys")
-    unknown = [k for k in values if k not in _LEAF_NDIM]
+    unknown = [k for k in values if k not in _LEAF_NDIM and k not in SWITCH_KEYS]
     if unknown:
-        raise UserError(
-            f"{_where(source, unknown[0])}: unknown key (known keys: {', '.join(_LEAF_NDIM)})"
-        )
+        known = ", ".join([*_LEAF_NDIM, *SWITCH_KEYS])
+        raise UserError(f"{_where(source, unknown[0])}: unknown key (known keys: {known})")
     missing = [k for k in REQUIRED_KEYS if k not in values]
     if missing:
         raise UserError(f"{_where(source, missing[0])}: required key is missing")
@@ -267,6 +273,12 @@ def validate_dict(values: Mapping[str, Any], source: str | None = None) -> dict[
     scalar("rotor_speed_min", nonneg=True)
     scalar("rotor_speed_max", positive=True)
     scalar("gravity", nonneg=True)
+    scalar("rotor_radius", nonneg=True)
+    for key in SWITCH_KEYS:
+        if key in values and not isinstance(values[key], (bool, np.bool_)):
+            raise UserError(f"{_where(source, key)}: expected true or false, got {values[key]!r}")
+    if values.get("ground_effect") and not out["rotor_radius"] > 0:
+        raise UserError(f"{_where(source, 'ground_effect')}: needs rotor_radius (m)")
     if not out["rotor_speed_max"] > out["rotor_speed_min"]:
         raise UserError(f"{_where(source, 'rotor_speed_max')}: must exceed rotor_speed_min")
 
@@ -329,15 +341,22 @@ def params_from_dict(
     """Validate a mapping of parameter-file keys and build `Params`."""
     arrays = validate_dict(values, source)
     if terms is None:
-        terms = Terms(**_term_flags(arrays, Terms()))
+        switches = {field: bool(values[key]) for key, field in SWITCH_KEYS.items() if key in values}
+        terms = Terms(**_term_flags(arrays, Terms()), **switches)
     dtype = jnp.zeros(()).dtype if dtype is None else jnp.dtype(dtype)
     leaves = {k: jnp.asarray(v, dtype=dtype) for k, v in arrays.items()}
     return Params(**leaves, terms=terms)
 
 
 def params_to_dict(params: Params) -> dict[str, Any]:
-    """Plain-Python parameter-file mapping of an unbatched `Params` (for TOML/JSON output)."""
-    return plain_values({key: getattr(params, key) for key in _LEAF_NDIM})
+    """Plain-Python parameter-file mapping of an unbatched `Params` (for TOML/JSON output);
+    `rotor_radius` and `ground_effect` only where given."""
+    keys = [k for k in _LEAF_NDIM if k != "rotor_radius" or float(params.rotor_radius) > 0]
+    out = plain_values({key: getattr(params, key) for key in keys})
+    for key, field in SWITCH_KEYS.items():
+        if getattr(params.terms, field):
+            out[key] = True
+    return out
 
 
 def plain_values(values: Mapping[str, Any]) -> dict[str, Any]:

@@ -22,6 +22,8 @@ __all__ = [
     "body_wrench",
     "allocation_matrix",
     "hover_speed",
+    "ground_effect_gain",
+    "rotor_heights",
 ]
 
 Array = jax.Array
@@ -82,16 +84,37 @@ def aerodynamic_terms(params: Params) -> bool:
     return params.terms.drag or params.terms.rotor_drag
 
 
+def rotor_heights(params: Params, rot: Array, pos: Array) -> Array:
+    """(R,) height of each rotor's centre above the ground (z = 0), m."""
+    r = params.rotor_positions
+    return pos[2] + rot[2, 0] * r[:, 0] + rot[2, 1] * r[:, 1] + rot[2, 2] * r[:, 2]
+
+
+def ground_effect_gain(params: Params, heights: Array) -> Array:
+    """T_IGE / T_OGE of each rotor at its height z (Cheeseman and Bennett, 1955):
+    1 / (1 - (R / (4 z))^2) for z up to 2 R, tapering smoothly (a cubic in z) to exactly 1 at
+    4 R and above, with z held at R / 2 or more below (a gain of at most 4/3)."""
+    radius = params.rotor_radius
+    z = jnp.maximum(heights, 0.5 * radius)
+    ratio = radius / (4 * z)
+    gain = 1 / (1 - ratio * ratio)
+    fade = jnp.clip((4 * radius - z) / (2 * radius), 0.0, 1.0)
+    return 1 + (gain - 1) * fade * fade * (3 - 2 * fade)
+
+
 def wrench_parts(
-    params: Params, w: Array, v_body: Array, omega: Array
+    params: Params, w: Array, v_body: Array, omega: Array, heights: Array | None = None
 ) -> tuple[Array, Array | None, Array]:
     """(thrust, force, torque) on the body, body frame, except gravity: the collective thrust
     () along +z_B, the other forces (3,) (body and rotor drag; None without them) and the
-    torque (3,) (thrust moments, reaction torques, rotor drag moments, gyroscopic torque)."""
+    torque (3,) (thrust moments, reaction torques, rotor drag moments, gyroscopic torque).
+    heights: (R,) rotor heights for the ground effect (None: out of ground effect)."""
     r = params.rotor_positions  # (R, 3)
     rx, ry, rz = r[:, 0], r[:, 1], r[:, 2]  # (R,)
     w2 = w * w
     thrust = w2 * params.k_thrust  # T_i, (R,)
+    if heights is not None:
+        thrust = thrust * ground_effect_gain(params, heights)
     lagged = params.terms.motor_lag
     # sum_i r_i x (0, 0, T_i) = (sum y_i T_i, -sum x_i T_i, 0); reaction s_i k_torque w_i^2.
     tx = _balanced_dot(ry, thrust, lagged)
