@@ -7,7 +7,14 @@ import argparse
 import sys
 from pathlib import Path
 
-from jaxquad.cli.options import add_vehicle_options, load_vehicle, number, vector, whole_steps
+from jaxquad.cli.options import (
+    add_vehicle_options,
+    integer,
+    load_vehicle,
+    number,
+    vector,
+    whole_steps,
+)
 from jaxquad.control.registry import CONTROLLERS
 from jaxquad.errors import UserError
 
@@ -40,6 +47,7 @@ def add_simulate_parser(sub) -> None:
         "(position PID), se3 (geometric tracking), lqr (hover)",
     )
     _add_closed_loop_options(sim)
+    _add_wind_options(sim)
     sim.add_argument(
         "--duration",
         metavar="S",
@@ -85,6 +93,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
         require_matplotlib("--plot")
     steps = whole_steps(args.duration, args.dt)
+    _check_wind_options(args)
     if args.controller is None:
         for name in _CLOSED_LOOP_OPTIONS:
             if getattr(args, name) is not None:
@@ -136,7 +145,16 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         if "rotor_speed" in init
         else jnp.asarray(first, dtype),
     )
-    states = rollout(params, state0, commands, args.dt, method=args.integrator, steps=steps)
+    wind = _wind(args, dtype)
+    if wind is not None and not (params.terms.drag or params.terms.rotor_drag):
+        print(
+            "jaxquad simulate: the vehicle has no drag or rotor_drag, so the wind does not act "
+            "on it",
+            file=sys.stderr,
+        )
+    states = rollout(
+        params, state0, commands, args.dt, method=args.integrator, steps=steps, wind=wind
+    )
     t = np.arange(steps + 1) * args.dt
     write_trajectory(args.out, t, states)
     if args.plot is not None:
@@ -169,6 +187,65 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             f"reference: max {error.max():.4g} m, final {error[-1]:.4g} m"
         )
     return 0
+
+
+# --------------------------------------------------------------------------- wind
+
+
+def _add_wind_options(sim: argparse.ArgumentParser) -> None:
+    group = sim.add_argument_group(
+        "wind",
+        "The velocity of the air, world frame (ENU), m/s: body and rotor drag act on the "
+        "vehicle's velocity relative to it. The options add up.",
+    )
+    group.add_argument("--wind", metavar="VX,VY,VZ", type=vector(3), help="steady (mean) wind, m/s")
+    group.add_argument(
+        "--turbulence",
+        choices=("light", "moderate", "severe"),
+        help="Dryden turbulence about the mean wind (MIL-HDBK-1797 low-altitude levels: wind "
+        "at 6 m of 15, 30, 45 kt)",
+    )
+    group.add_argument(
+        "--gust",
+        metavar="T0,DURATION,VX,VY,VZ",
+        type=vector(5),
+        help="a 1-cosine gust from T0 for DURATION s, peak VX,VY,VZ m/s",
+    )
+    group.add_argument(
+        "--seed",
+        metavar="K",
+        type=integer(0),
+        help="seed of the turbulence (default 0; the same seed gives the same field)",
+    )
+
+
+def _check_wind_options(args: argparse.Namespace) -> None:
+    if args.gust is not None and not args.gust[1] > 0:
+        raise UserError(f"--gust: DURATION must be positive, got {args.gust[1]:g}")
+    if args.seed is not None and args.turbulence is None:
+        raise UserError("--seed: only with --turbulence (nothing else is random)")
+
+
+def _wind(args: argparse.Namespace, dtype):
+    """The wind model of the options (None in calm air)."""
+    import jax.numpy as jnp
+
+    from jaxquad import wind as air
+
+    parts = []
+    mean = args.wind or (0.0, 0.0, 0.0)
+    if args.turbulence is not None:
+        parts.append(air.dryden(mean, turbulence=args.turbulence, key=args.seed or 0, dtype=dtype))
+    elif args.wind is not None:
+        parts.append(air.ConstantWind(jnp.asarray(mean, dtype)))
+    if args.gust is not None:
+        t0, duration, *peak = args.gust
+        parts.append(
+            air.Gust(jnp.asarray(t0, dtype), jnp.asarray(duration, dtype), jnp.asarray(peak, dtype))
+        )
+    if not parts:
+        return None
+    return parts[0] if len(parts) == 1 else air.WindSum(tuple(parts))
 
 
 # --------------------------------------------------------------------------- closed loop

@@ -475,6 +475,21 @@ BAD_ARGS: list[tuple[str, list[str], list[str]]] = [
         ["--integrator", "bogus"],
     ),
     ("unknown option", [*SCEN, *SHORT, "--out", OUT, "--speed", "2"], ["--speed"]),
+    ("wind two numbers", [*SCEN, *SHORT, "--out", OUT, "--wind", "1,2"], ["--wind", "'1,2'"]),
+    ("wind not finite", [*SCEN, *SHORT, "--out", OUT, "--wind", "1,inf,0"], ["--wind"]),
+    (
+        "unknown turbulence",
+        [*SCEN, *SHORT, "--out", OUT, "--turbulence", "strong"],
+        ["--turbulence", "'strong'"],
+    ),
+    (
+        "gust duration",
+        [*SCEN, *SHORT, "--out", OUT, "--gust", "1,-0.5,0,2,0"],
+        ["--gust", "DURATION"],
+    ),
+    ("gust four numbers", [*SCEN, *SHORT, "--out", OUT, "--gust", "1,0.5,0,2"], ["--gust"]),
+    ("seed alone", [*SCEN, *SHORT, "--out", OUT, "--seed", "3"], ["--seed", "--turbulence"]),
+    ("seed negative", [*SCEN, *SHORT, "--out", OUT, "--seed", "-1"], ["--seed"]),
 ]
 
 
@@ -541,3 +556,32 @@ def test_simulate_help_documents_every_option(capsys):
         "--plot",
     ):
         assert option in text, option
+
+
+def test_wind_options_tilt_a_held_vehicle_and_the_seed_fixes_the_turbulence(tmp_path):
+    """--wind: the se3 hover settles tilted into the wind (thrust toward -x for wind along +x);
+    --turbulence with one seed gives one field, another seed another; a vehicle without drag
+    is told the wind does not act on it."""
+    base = ["simulate", "--preset", "crazyflie", "--controller", "se3", "--duration", "3",
+            "--dt", "0.002"]  # fmt: skip
+    paths = {}
+    for name, extra in {
+        "calm": [],
+        "wind": ["--wind", "2,0,0"],
+        "seed1": ["--wind", "2,0,0", "--turbulence", "moderate", "--seed", "1"],
+        "seed1b": ["--wind", "2,0,0", "--turbulence", "moderate", "--seed", "1"],
+        "seed2": ["--wind", "2,0,0", "--turbulence", "moderate", "--seed", "2"],
+    }.items():
+        paths[name] = tmp_path / f"{name}.csv"
+        rc, _, err = run([*base, *extra, "--out", paths[name]])
+        assert rc == 0, err
+    read = {k: np.genfromtxt(v, delimiter=",", names=True) for k, v in paths.items()}
+    assert abs(read["calm"]["pitch"][-1]) < 1e-4
+    assert read["wind"]["pitch"][-1] < -np.radians(1.0)  # thrust leans into the wind, to -x
+    assert abs(read["wind"]["vx"][-1]) < 1e-2  # held
+    np.testing.assert_array_equal(read["seed1"]["x"], read["seed1b"]["x"])
+    assert np.max(np.abs(read["seed1"]["x"] - read["seed2"]["x"])) > 1e-3
+    still = ["simulate", "--preset", "seed004", "--scenario", "seed004", "--duration", "0.1",
+             "--dt", "0.01", "--wind", "3,0,0", "--out", tmp_path / "s.csv"]  # fmt: skip
+    rc, _, err = run(still)
+    assert rc == 0 and "does not act" in err
