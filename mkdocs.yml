@@ -78,6 +78,7 @@ nav:
       - Command line: command-line.md
       - Parameter files: parameter-files.md
       - Trajectories and control: trajectories-and-control.md
+      - Wind and the ground: wind.md
       - System identification: identification.md
       - Monte-Carlo studies: sweeps.md
       - Car, sizing, motors: models.md
@@ -97,6 +98,7 @@ nav:
       - jaxquad.flatness: api/flatness.md
       - jaxquad.sysid: api/sysid.md
       - jaxquad.sweep: api/sweep.md
+      - jaxquad.wind: api/wind.md
       - jaxquad.ground: api/ground.md
       - jaxquad.motor: api/motor.md
       - jaxquad.sizing: api/sizing.md

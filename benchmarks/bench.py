@@ -29,7 +29,7 @@ from report import format_table, plot_throughput
 
 from jaxquad import Terms
 
-TERM_NAMES = tuple(f.name for f in dataclasses.fields(Terms))
+TERM_NAMES = tuple(f.name for f in dataclasses.fields(Terms) if f.name != "ground_effect")
 
 
 def _whole(text: str) -> int:

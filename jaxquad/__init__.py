@@ -291,3 +291,8 @@ __all__ += [
     "write_fit_json",
     "write_log",
 ]
+
+# Wind: the velocity of the air, an input of the rollouts.
+from jaxquad import wind  # noqa: E402
+
+__all__ += ["wind"]

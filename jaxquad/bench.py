@@ -45,7 +45,9 @@ __all__ = [
     "run_bench",
 ]
 
-TERM_NAMES = tuple(f.name for f in dataclasses.fields(jq.Terms))
+# The force terms of the benchmark vehicle (the ground effect, which depends on the height,
+# is not one: the hand-written baselines do not model it).
+TERM_NAMES = tuple(f.name for f in dataclasses.fields(jq.Terms) if f.name != "ground_effect")
 # Values that switch each optional term on for the seed004 airframe (the cost of a term does
 # not depend on its value). Saturation: the bounds bracket the commands used here.
 TERM_VALUES: dict[str, dict[str, Any]] = {

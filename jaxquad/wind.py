@@ -254,7 +254,8 @@ def dryden(
       turbulence: "light", "moderate" or "severe": sigma_w = 0.1 W20 (W20 the level's wind
         speed at 20 ft: 15, 30, 45 kt), sigma_u = sigma_v = sigma_w / (0.177 + 0.000823 h)^0.4,
         L_w = h, L_u = L_v = h / (0.177 + 0.000823 h)^1.2 (h the altitude in feet).
-      sigma, length: (3,) intensities (m/s) and length scales (m) instead of a level.
+      sigma: (3,) intensities of u, v, w (m/s), with `length`, instead of a level.
+      length: (3,) length scales L_u, L_v, L_w (m).
       altitude: h for the level's length scales and intensities, m (default 20 ft).
       airspeed: the speed V of the field past the vehicle, m/s; default the mean wind's speed,
         or the level's W20 where that is larger (turbulence in calm air keeps the time scales

@@ -40,6 +40,7 @@ NAMESPACES = [
     "sizing",
     "io",
     "plots",
+    "wind",
 ]
 
 _FENCE = re.compile(r"^```python[ \t]*\n(.*?)^```[ \t]*$", re.S | re.M)

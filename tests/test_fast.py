@@ -15,7 +15,7 @@ import jaxquad as jq
 from jaxquad import fast as _fast
 from jaxquad.multirotor.params import Terms
 
-TERM_NAMES = ("drag", "rotor_drag", "motor_lag", "gyroscopic", "saturation")
+TERM_NAMES = ("drag", "rotor_drag", "motor_lag", "gyroscopic", "saturation", "ground_effect")
 
 
 def _vehicle(terms: Terms, rotors: int = 4) -> jq.Params:
@@ -38,6 +38,7 @@ def _vehicle(terms: Terms, rotors: int = 4) -> jq.Params:
         rotor_inertia=3e-5,
         rotor_speed_min=200.0,
         rotor_speed_max=700.0,
+        rotor_radius=0.3,
     )
 
 
@@ -55,7 +56,7 @@ def _states(params: jq.Params, n: int, seed: int, euler: bool = False):
     return jax.vmap(jq.to_euler_state)(s) if euler else s
 
 
-def _plain_rollout(params, state0, commands, dt, method="rk4"):
+def _plain_rollout(params, state0, commands, dt, method="rk4", air=None):
     """RK4 (or Euler) of `jq.dynamics` for one vehicle, written out: the reference."""
     tab = jq.TABLEAUS[method]
 
@@ -65,7 +66,7 @@ def _plain_rollout(params, state0, commands, dt, method="rk4"):
             stage = state
             for a, k in zip(tab.a[i], ks, strict=False):
                 stage = jax.tree.map(lambda x, d, a=a: x + a * dt * d, stage, k)
-            ks.append(jq.dynamics(params, stage, command))
+            ks.append(jq.dynamics(params, stage, command, air))
         new = state
         for b, k in zip(tab.b, ks, strict=True):
             new = jax.tree.map(lambda x, d, b=b: x + b * dt * d, new, k)
@@ -86,25 +87,28 @@ def _close(a, b, rtol):
 
 
 @pytest.mark.parametrize(
-    "on", [tuple(i == j for j in range(5)) for i in range(5)] + [(False,) * 5, (True,) * 5]
+    "on", [tuple(i == j for j in range(6)) for i in range(6)] + [(False,) * 6, (True,) * 6]
 )
 def test_fast_dynamics_equals_vmap_of_dynamics_for_every_term(on, precision):
     """The fast composition of the stages (barriers, component-first layout) on a block of
-    vehicles equals `jq.dynamics` of each vehicle, each term alone, none and all, in float64
-    and in float32 (to the rounding of a different order of operations)."""
+    vehicles equals `jq.dynamics` of each vehicle, each term alone, none and all, in calm air
+    and in a wind, in float64 and in float32 (to the rounding of a different order of
+    operations)."""
     params = _vehicle(Terms(**dict(zip(TERM_NAMES, on, strict=True))))
     assert params.mass.dtype == precision.dtype
     n = 5
-    for euler in (False, True):
+    wind = jnp.asarray(np.random.default_rng(2).normal(0.0, 3.0, (n, 3)))
+    for euler, air in ((False, None), (True, None), (False, wind)):
         states = _states(params, n, seed=sum(on), euler=euler)
         commands = jnp.asarray(np.random.default_rng(1).uniform(150.0, 750.0, (n, 4)))
-        want = jax.vmap(jq.dynamics, in_axes=(None, 0, 0))(params, states, commands)
+        want = jax.vmap(jq.dynamics, in_axes=(None, 0, 0, 0))(params, states, commands, air)
         last = _fast.to_batch_last(params)
         got = jax.jit(_fast.fast_dynamics)(
             last,
             jq.inverse_inertia(last),
             jax.tree.map(lambda x: x.T, states),
             commands.T,
+            None if air is None else air.T,
         )
         assert got.vel.dtype == precision.dtype
         _close(jax.tree.map(lambda x: x.T, got), want, precision.tol(1e-12, 2e-5))
@@ -116,7 +120,7 @@ def test_fast_dynamics_equals_vmap_of_dynamics_for_every_term(on, precision):
     [
         (Terms(), 4, False, True),  # thrust alone, instant rotors: the plain step
         (Terms(drag=True, gyroscopic=True), 4, True, False),  # the packed step, Euler state
-        (Terms(True, True, True, True, True), 6, False, True),  # every term, six rotors
+        (Terms(True, True, True, True, True, True), 6, False, True),  # every term, six rotors
     ],
 )
 def test_batch_rollout_equals_vmap_of_the_plain_scan(terms, rotors, euler, gradient, precision):
@@ -130,9 +134,13 @@ def test_batch_rollout_equals_vmap_of_the_plain_scan(terms, rotors, euler, gradi
     s0 = _states(params, n, seed=rotors, euler=euler)
     s0 = s0.replace(omega=0.2 * s0.omega, vel=0.2 * s0.vel)
     commands = jnp.asarray(np.random.default_rng(3).uniform(350.0, 650.0, (n, steps, rotors)))
-    want = jax.vmap(_plain_rollout, in_axes=(None, 0, 0, None))(params, s0, commands, dt)
+    # With every term, each vehicle flies in its own wind.
+    air = jnp.asarray(np.random.default_rng(4).normal(0.0, 3.0, (n, 3))) if rotors == 6 else None
+    want = jax.vmap(_plain_rollout, in_axes=(None, 0, 0, None, None, 0))(
+        params, s0, commands, dt, "rk4", air
+    )
     for chunk in (None, 4):
-        got = jq.batch_rollout(params, s0, commands, dt, save="final", chunk=chunk)
+        got = jq.batch_rollout(params, s0, commands, dt, save="final", chunk=chunk, wind=air)
         assert got.pos.dtype == precision.dtype
         _close(got, want, precision.tol(1e-11, 2e-5))
     if not (gradient and precision.x64):
@@ -140,7 +148,9 @@ def test_batch_rollout_equals_vmap_of_the_plain_scan(terms, rotors, euler, gradi
 
     @jax.jit
     def loss(mass, state0):
-        final = jq.batch_rollout(params.replace(mass=mass), state0, commands, dt, save="final")
+        final = jq.batch_rollout(
+            params.replace(mass=mass), state0, commands, dt, save="final", wind=air
+        )
         return jnp.sum(final.pos**2) + jnp.sum(final.omega**2)
 
     g_mass, g_state = jax.jit(jax.grad(loss, argnums=(0, 1)))(params.mass, s0)
