@@ -99,6 +99,7 @@ nav:
       - jaxquad.sysid: api/sysid.md
       - jaxquad.sweep: api/sweep.md
       - jaxquad.wind: api/wind.md
+      - jaxquad.sensors: api/sensors.md
       - jaxquad.ground: api/ground.md
       - jaxquad.motor: api/motor.md
       - jaxquad.sizing: api/sizing.md

@@ -292,7 +292,8 @@ __all__ += [
     "write_log",
 ]
 
-# Wind: the velocity of the air, an input of the rollouts.
-from jaxquad import wind  # noqa: E402
+# Wind (the velocity of the air, an input of the rollouts) and sensors (IMU and
+# motion-capture readings of a flight).
+from jaxquad import sensors, wind  # noqa: E402
 
-__all__ += ["wind"]
+__all__ += ["sensors", "wind"]

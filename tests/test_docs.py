@@ -40,6 +40,7 @@ NAMESPACES = [
     "sizing",
     "io",
     "plots",
+    "sensors",
     "wind",
 ]
 
