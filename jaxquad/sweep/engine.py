@@ -12,7 +12,7 @@ import numpy as np
 
 from jaxquad.errors import UserError
 from jaxquad.integrate import COMPILER_OPTIONS
-from jaxquad.sweep.recorder import _STATE_LEAVES, _VEHICLE_LEAVES, _flight
+from jaxquad.sweep.recorder import _flight, input_leaves
 from jaxquad.sweep.sampling import sample_vehicles
 from jaxquad.sweep.study import _MAX_BLOCK, Study, _dtype, _fingerprint
 
@@ -53,10 +53,11 @@ class _Engine:
         for d, sharding in enumerate(self.shardings):
             a, b = lo + d * self.block, lo + (d + 1) * self.block
             block = {}
-            for key in _VEHICLE_LEAVES + _STATE_LEAVES:
-                x = np.asarray(sample[key][a : min(b, hi)], dtype)
+            for key in input_leaves(self.study):
+                kind = np.uint32 if key == "wind_key" else dtype
+                x = np.asarray(sample[key][a : min(b, hi)], kind)
                 if len(x) < self.block:  # pad with copies of the chunk's last vehicle
-                    last = np.asarray(sample[key][hi - 1 : hi], dtype)
+                    last = np.asarray(sample[key][hi - 1 : hi], kind)
                     x = np.concatenate([x, np.repeat(last, self.block - len(x), axis=0)])
                 block[key] = jax.device_put(x, sharding)
             blocks.append(block)
@@ -104,7 +105,7 @@ def _results(study: Study, sample: dict[str, np.ndarray], raw: dict[str, np.ndar
         diverged = ~raw["finite"] | ~(f64["max_error"] <= study.diverge)
         settled_for = study.duration - f64["unsettled"]
         recovered = ~diverged & (settled_for >= study.hold - 1e-9 * study.duration)
-        out = {k: sample[k] for k in ("index",) + _REPORTED}
+        out = {k: sample[k] for k in ("index",) + reported(study)}
         out["recovered"] = recovered
         out["diverged"] = diverged
         out["settle_time"] = np.where(recovered, f64["unsettled"], np.nan)
@@ -134,6 +135,15 @@ _REPORTED = (
     "rate0",
     "speed0",
 )
+
+
+#: Sampled quantities of the wind reported per vehicle (in studies with a [wind] table).
+_REPORTED_WIND = ("wind_speed", "wind_direction")
+
+
+def reported(study: Study) -> tuple[str, ...]:
+    """The sampled quantities reported per vehicle in this study."""
+    return _REPORTED + (_REPORTED_WIND if study.has_wind else ())
 
 
 def simulate_vehicles(

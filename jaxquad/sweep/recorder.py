@@ -104,6 +104,40 @@ _VEHICLE_LEAVES = ("mass", "inertia", "k_thrust", "k_torque", "rotor_positions",
 _STATE_LEAVES = ("vel", "quat", "omega")
 
 
+def input_leaves(study: Study) -> tuple[str, ...]:
+    """The per-vehicle arrays of a block that the flight reads."""
+    wind = ()
+    if study.has_wind:
+        wind = ("wind_mean",) + (
+            ("wind_key", "wind_airspeed") if study.turbulence != "none" else ()
+        )
+    return _VEHICLE_LEAVES + _STATE_LEAVES + wind
+
+
+def study_wind(study: Study, inputs: dict[str, Array], dtype: Any) -> Any:
+    """The wind of a block of vehicles: per-vehicle mean (and turbulence), a shared gust."""
+    if not study.has_wind:
+        return None
+    from jaxquad import wind as air
+
+    mean = inputs["wind_mean"].astype(dtype)
+    if study.turbulence == "none":
+        parts = [air.ConstantWind(mean)]
+    else:
+        level = air.dryden(turbulence=study.turbulence, dtype=dtype)
+        parts = [
+            level.replace(
+                mean=mean, airspeed=inputs["wind_airspeed"].astype(dtype), key=inputs["wind_key"]
+            )
+        ]
+    if study.gust:
+        t0, duration, *peak = study.gust
+        parts.append(
+            air.Gust(jnp.asarray(t0, dtype), jnp.asarray(duration, dtype), jnp.asarray(peak, dtype))
+        )
+    return parts[0] if len(parts) == 1 else air.WindSum(tuple(parts))
+
+
 def reference_trajectory(study: Study, dtype: Any = None) -> Any:
     """The trajectory the study's vehicles fly (see `Study.trajectory`), starting at the
     origin."""
@@ -165,6 +199,7 @@ def _flight(study: Study) -> Callable[[dict[str, Array]], dict[str, Array]]:
             steps=study.steps,
             chunk=None,
             return_memory=True,
+            wind=study_wind(study, inputs, dtype),
         )
         final = jax.tree.map(lambda x: x[:, -1], states) if every else states
         finite = is_finite(final)

@@ -100,4 +100,48 @@ def sample_vehicles(study: Study, start: int = 0, stop: int | None = None) -> di
     out["heading_error0"] = np.abs(out["yaw0"])
     out["rate0"] = np.linalg.norm(out["omega"], axis=-1)
     out["speed0"] = np.linalg.norm(out["vel"], axis=-1)
+    if study.has_wind:
+        out.update(_wind_draws(study, start, stop))
+    return out
+
+
+def _wind_draws(study: Study, start: int, stop: int) -> dict[str, np.ndarray]:
+    """Each vehicle's mean wind (its horizontal speed and direction drawn from a stream of
+    their own, so that a [wind] table changes no other draw), and for turbulence its
+    airspeed and the key of its field (``fold_in(PRNGKey(seed), index)``)."""
+    z, u = [], []
+    for block in range(start // _RNG_BLOCK, (stop - 1) // _RNG_BLOCK + 1):
+        seq = np.random.SeedSequence([study.seed, block, 1])
+        rng = np.random.Generator(np.random.PCG64(seq))
+        if study.distribution == "normal":
+            zb = np.clip(rng.standard_normal(_RNG_BLOCK), -3.0, 3.0)
+        else:
+            zb = rng.uniform(-1.0, 1.0, _RNG_BLOCK)
+        ub = rng.random(_RNG_BLOCK)
+        lo = max(start - block * _RNG_BLOCK, 0)
+        hi = min(stop - block * _RNG_BLOCK, _RNG_BLOCK)
+        z.append(zb[lo:hi])
+        u.append(ub[lo:hi])
+    z, u = np.concatenate(z), np.concatenate(u)
+    mx, my, mz = study.wind_mean
+    speed = np.maximum(np.hypot(mx, my) + study.wind_speed_spread * z, 0.0)
+    if study.wind_direction == "fixed":
+        heading = np.full_like(speed, np.arctan2(my, mx))
+    else:
+        heading = 2.0 * np.pi * u - np.pi  # uniform in [-pi, pi)
+    mean = np.stack([speed * np.cos(heading), speed * np.sin(heading), np.full_like(speed, mz)], -1)
+    out = {
+        "wind_mean": mean,
+        "wind_speed": speed,
+        "wind_direction": np.degrees(heading),
+    }
+    if study.turbulence != "none":
+        from jaxquad.wind import TURBULENCE
+
+        base = jax.random.PRNGKey(study.seed)
+        index = np.arange(start, stop)
+        keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jax.numpy.asarray(index))
+        out["wind_key"] = np.asarray(keys, np.uint32)
+        reference = TURBULENCE[study.turbulence]
+        out["wind_airspeed"] = np.maximum(np.linalg.norm(mean, axis=-1), max(reference, 1.0))
     return out

@@ -55,7 +55,8 @@ class Study:
     """A Monte-Carlo study (`load_study` reads it from TOML: n, seed, duration, dt, integrator
     and precision at the top; the tables [vehicle]; [controller] name = controller, rate =
     controller_rate; [spread] distribution and the spreads; [initial] tilt, yaw, rate,
-    velocity; [criteria] settle_position, settle_tilt, hold, diverge; [output] trace_rate).
+    velocity; [criteria] settle_position, settle_tilt, hold, diverge; [output] trace_rate;
+    [wind] mean, speed_spread, direction, turbulence, gust).
 
     Attributes:
       n: number of vehicles.  seed: random seed (non-negative integer).
@@ -79,6 +80,13 @@ class Study:
         last `hold` seconds (settle_time <= duration - hold).
       diverge: m, a vehicle farther than this from the hover point (or non-finite) diverged.
       trace_rate: Hz, altitude samples per vehicle for the fan chart (0: none).
+      wind_mean: (3,) the mean wind, world frame, m/s ([wind] mean).
+      wind_speed_spread: m/s, standard deviation (normal) or half-width (uniform) of each
+        vehicle's horizontal wind speed about that of `wind_mean` (floored at 0).
+      wind_direction: "fixed" (the mean's horizontal direction) or "random" (uniform).
+      turbulence: "none", or a Dryden level ("light", "moderate", "severe") about each
+        vehicle's mean wind, an independent field per vehicle.
+      gust: () for none, or (t0, duration, vx, vy, vz): a 1-cosine gust for every vehicle.
       trajectory: what the vehicles fly: "hover" at the origin, or one lap of a "circle" or
         "lemniscate" of `radius` m (half-width) in the horizontal plane z = 0, rest to rest
         over the whole flight, starting at the origin. Distances (settle, diverge, final
@@ -116,11 +124,27 @@ class Study:
     trace_rate: float = 20.0
     trajectory: str = "hover"
     radius: float = 1.0
+    wind_mean: tuple[float, ...] = (0.0, 0.0, 0.0)
+    wind_speed_spread: float = 0.0
+    wind_direction: str = "fixed"
+    turbulence: str = "none"
+    gust: tuple[float, ...] = ()
     source: str | None = dataclasses.field(default=None, compare=False)
 
     @property
     def steps(self) -> int:
         return round(self.duration / self.dt)
+
+    @property
+    def has_wind(self) -> bool:
+        """Whether the air moves in this study (a [wind] table other than calm)."""
+        return (
+            any(self.wind_mean)
+            or self.wind_speed_spread > 0
+            or self.wind_direction != "fixed"
+            or self.turbulence != "none"
+            or bool(self.gust)
+        )
 
     @property
     def trace_every(self) -> int:
@@ -149,7 +173,17 @@ _SECTIONS = {
     "controller": ("name", "rate"),
     "reference": ("trajectory", "radius"),
     "output": ("trace_rate",),
+    "wind": ("mean", "speed_spread", "direction", "turbulence", "gust"),
 }
+# [wind] keys -> Study fields.
+_WIND_FIELDS = {
+    "mean": "wind_mean",
+    "speed_spread": "wind_speed_spread",
+    "direction": "wind_direction",
+    "turbulence": "turbulence",
+    "gust": "gust",
+}
+TURBULENCE_LEVELS = ("none", "light", "moderate", "severe")
 TRAJECTORIES = ("hover", "circle", "lemniscate")
 _TOP = ("n", "seed", "duration", "dt", "integrator", "precision")
 
@@ -182,12 +216,29 @@ def _choice(value: Any, key: str, source: str | None, choices) -> str:
     return value
 
 
+def _vector(value: Any, key: str, source: str | None, sizes: tuple[int, ...]) -> tuple:
+    """A list of finite numbers of one of `sizes` lengths."""
+    if not isinstance(value, (list, tuple)) or len(value) not in sizes:
+        want = " or ".join(str(n) for n in sizes)
+        raise UserError(f"{_at(source, key)}: expected a list of {want} numbers, got {value!r}")
+    out = []
+    for item in value:
+        if isinstance(item, bool) or not isinstance(item, (int, float)):
+            raise UserError(f"{_at(source, key)}: expected numbers, got {item!r}")
+        if not math.isfinite(item):
+            raise UserError(f"{_at(source, key)}: values must be finite, got {item!r}")
+        out.append(float(item))
+    return tuple(out)
+
+
 def study_to_dict(study: Study) -> dict[str, Any]:
     """The study as flat field values (the inverse of `study_from_dict`)."""
     out = {f.name: getattr(study, f.name) for f in dataclasses.fields(study)}
     out.pop("source")
     out["vehicle"] = dict(study.vehicle)
     out["spread"] = dict(study.spread)
+    out["wind_mean"] = list(study.wind_mean)
+    out["gust"] = list(study.gust)
     return out
 
 
@@ -274,6 +325,13 @@ def study_from_dict(values: Mapping[str, Any], source: str | None = None) -> Stu
             f"{_at(source, 'controller.name')}: {controller} holds a hover only (use se3 or "
             f"cascaded to track a {trajectory})"
         )
+    wind_mean = _vector(get["wind_mean"], "wind.mean", source, (3,))
+    wind_speed_spread = _number(get["wind_speed_spread"], "wind.speed_spread", source)
+    wind_direction = _choice(get["wind_direction"], "wind.direction", source, ("fixed", "random"))
+    turbulence = _choice(get["turbulence"], "wind.turbulence", source, TURBULENCE_LEVELS)
+    gust = _vector(get["gust"], "wind.gust", source, (0, 5))
+    if gust and not gust[1] > 0:
+        raise UserError(f"{_at(source, 'wind.gust')}: the duration (second) must be positive")
     vehicle = get["vehicle"]
     if not isinstance(vehicle, Mapping):
         raise UserError(f"{_at(source, 'vehicle')}: expected a table")
@@ -300,6 +358,11 @@ def study_from_dict(values: Mapping[str, Any], source: str | None = None) -> Stu
         trace_rate=trace_rate,
         trajectory=trajectory,
         radius=radius,
+        wind_mean=wind_mean,
+        wind_speed_spread=wind_speed_spread,
+        wind_direction=wind_direction,
+        turbulence=turbulence,
+        gust=gust,
         source=source,
     )
     _nominal_values(study)  # validate the vehicle now, naming the study file
@@ -329,6 +392,8 @@ def _flatten_toml(values: Mapping[str, Any], source: str) -> dict[str, Any]:
                     flat.setdefault("spread", {})[sub] = item
                 elif key == "controller":
                     flat["controller" if sub == "name" else "controller_rate"] = item
+                elif key == "wind":
+                    flat[_WIND_FIELDS[sub]] = item
                 else:
                     flat[sub] = item
         else:
@@ -371,6 +436,12 @@ def study_to_toml(study: Study) -> str:
     for section in ("initial", "criteria", "reference", "output"):
         lines += ["", f"[{section}]"]
         lines += [f"{k} = {toml_value(getattr(study, k))}" for k in _SECTIONS[section]]
+    if study.has_wind:  # a calm study's file (and fingerprint) has no [wind]
+        lines += ["", "[wind]"]
+        lines += [
+            f"{k} = {toml_value(list(v) if isinstance(v, tuple) else v)}"
+            for k, v in ((k, getattr(study, f)) for k, f in _WIND_FIELDS.items())
+        ]
     return "\n".join(lines) + "\n"
 
 

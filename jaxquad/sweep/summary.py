@@ -11,7 +11,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from jaxquad.sweep.engine import _REPORTED
+from jaxquad.sweep.engine import reported
 from jaxquad.sweep.study import _PERCENTILES, METRICS, Study, study_to_toml
 
 Array = jax.Array
@@ -84,7 +84,7 @@ def summarize(study: Study, results: Mapping[str, np.ndarray]) -> dict[str, Any]
             entry["max"] = _g(float(np.max(v)))
         metrics[name] = entry
         if valid.sum() >= 3:
-            rho = {k: spearman(results[k][valid], x[valid]) for k in _REPORTED}
+            rho = {k: spearman(results[k][valid], x[valid]) for k in reported(study)}
             rho = {k: r for k, r in rho.items() if math.isfinite(r)}
             if rho:
                 best = max(rho, key=lambda k: abs(rho[k]))
