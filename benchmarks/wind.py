@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import sys
@@ -94,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
             times[key].append(time.perf_counter() - t)
     out = {
         "cpu": _cpu(),
-        "cores": jax.local_device_count(),
+        "cores": os.cpu_count(),
+        "devices": jax.local_device_count(),
         "jax": jax.__version__,
         "n": n,
         "steps": steps,

@@ -4,6 +4,8 @@ Body drag and rotor drag act on the velocity of the vehicle relative to the air,
 ``v_B - R^T w_air(t, pos)`` (world frame, ENU, m/s). A wind model is a pytree with the
 protocol of a policy, for one vehicle:
 
+- ``wind.prepare(t0, dt, steps) -> wind``: the model for a rollout of `steps` steps of dt
+  from t0 (turbulence draws its noise for the whole flight here, outside the step loop);
 - ``wind.init(t0) -> memory``: its initial memory (the filter states of turbulence);
 - ``wind(memory, t, pos) -> (3,)``: the air velocity at an integrator stage;
 - ``wind.update(memory, k, t, dt) -> memory``: after step k (from t to t + dt).
@@ -41,6 +43,8 @@ __all__ = [
     "dryden_psd",
     "sample_wind",
     "wind_axes",
+    "batched_leaves",
+    "for_step",
 ]
 
 Array = jax.Array
@@ -58,6 +62,9 @@ class Wind:
 
     NDIMS: dict[str, int] = {}
 
+    def prepare(self, t0: Array, dt: Array, steps: int) -> Wind:
+        return self
+
     def init(self, t0: Array) -> Any:
         return ()
 
@@ -72,7 +79,11 @@ class Wind:
         return dataclasses.replace(
             self,
             **{
-                name: (0 if jnp.ndim(getattr(self, name)) > nd else None)
+                name: (
+                    0
+                    if getattr(self, name) is not None and jnp.ndim(getattr(self, name)) > nd
+                    else None
+                )
                 for name, nd in self.NDIMS.items()
             },
         )
@@ -123,6 +134,9 @@ class WindSum(Wind):
 
     parts: tuple
 
+    def prepare(self, t0, dt, steps):
+        return WindSum(tuple(p.prepare(t0, dt, steps) for p in self.parts))
+
     def init(self, t0):
         return tuple(p.init(t0) for p in self.parts)
 
@@ -156,10 +170,14 @@ class Dryden(Wind):
         H_u(s) = sigma_u sqrt(2 L_u / (pi V)) / (1 + (L_u / V) s)
         H_v(s) = sigma_v sqrt(L_v / (pi V)) (1 + sqrt(3) (L_v / V) s) / (1 + (L_v / V) s)^2
 
-    (w as v), discretised exactly for the step (the sampled process has the continuous
-    process's covariance at the sample times) and held over each step. The filters start in
-    their stationary distribution. Step k's noise comes from ``fold_in(key, k + 1)``, so the
-    same key gives the same field whatever the batch, block or device.
+    (w as v), discretised exactly for the update interval (the sampled process has the
+    continuous process's covariance at the update times) and held between updates. The
+    filters start in their stationary distribution and advance every
+    ``hold = max(1, round(1 / (rate dt)))`` steps (about `rate` Hz; the spectra's corners lie
+    near V / (2 pi L), a fraction of a hertz to a few hertz). The noise of update m is
+    ``normal(fold_in(key, m + 1), (5,))``, drawn for the whole flight before the step loop
+    (`prepare`): the same key gives the same field whatever the batch, block, device or
+    length of the flight.
 
     Attributes:
       mean: (3,) mean wind, world frame, m/s.
@@ -167,6 +185,11 @@ class Dryden(Wind):
       length: (3,) length scales L_u, L_v, L_w, m.
       airspeed: () V, m/s.
       key: (2,) uint32 raw PRNG key (`jax.random.PRNGKey`).
+      noise: (U, 5) the updates' noise, set by `prepare` (None before).
+      coef: (14,) the updates' coefficients, set by `prepare`.
+      rate: updates per second, Hz (static; at most one per step).
+      every: steps between updates, set for a rollout's step (static; None: computed from
+        the step inside the loop, and noise drawn for every step).
     """
 
     mean: Array
@@ -174,7 +197,19 @@ class Dryden(Wind):
     length: Array
     airspeed: Array
     key: Array
-    NDIMS = {"mean": 1, "sigma": 1, "length": 1, "airspeed": 0, "key": 1}
+    noise: Array | None = None
+    coef: Array | None = None
+    rate: float = static_field(default=50.0)
+    every: int | None = static_field(default=None)
+    NDIMS = {
+        "mean": 1,
+        "sigma": 1,
+        "length": 1,
+        "airspeed": 0,
+        "key": 1,
+        "noise": 2,
+        "coef": 1,
+    }
 
     @classmethod
     def per_vehicle(cls, model: Dryden, n: int) -> Dryden:
@@ -184,47 +219,89 @@ class Dryden(Wind):
     def replace(self, **changes: Any) -> Dryden:
         return dataclasses.replace(self, **changes)
 
-    def _noise(self, k: Array, dtype: Any) -> Array:
-        return jax.random.normal(jax.random.fold_in(self.key, k), (5,), dtype)
+    def hold(self, dt: Array) -> Array:
+        """Steps between updates of the filters."""
+        if self.every is not None:
+            return jnp.asarray(self.every, jnp.int32)
+        return jnp.maximum(jnp.round(1 / (self.rate * dt)), 1).astype(jnp.int32)
+
+    def for_step(self, dt: Any) -> Dryden:
+        """The model with `every` set for a step dt known before tracing (then only the
+        noise of the flight's updates is drawn)."""
+        try:
+            dt = float(dt)
+        except (TypeError, jax.errors.ConcretizationTypeError):
+            return self
+        return self.replace(every=max(1, round(1.0 / (self.rate * dt))))
+
+    def prepare(self, t0, dt, steps):
+        # One row of noise per update of the flight (at most one per step), and the update's
+        # coefficients, which are the same at every update.
+        rows = steps if self.every is None else steps // self.every + 1
+        m = jnp.arange(rows, dtype=jnp.uint32)
+        noise = jax.vmap(
+            lambda i: jax.random.normal(jax.random.fold_in(self.key, i + 1), (5,), self.mean.dtype)
+        )(m)
+        h = self.hold(dt).astype(self.mean.dtype) * dt
+        return self.replace(noise=noise, coef=_coefficients(self, h))
 
     def init(self, t0):
         dtype = self.mean.dtype
-        n = self._noise(jnp.asarray(0, jnp.uint32), dtype)
+        n = jax.random.normal(jax.random.fold_in(self.key, 0), (5,), dtype)
         su, sv, sw = self.sigma[0], self.sigma[1], self.sigma[2]
-        chol = np.linalg.cholesky(_P2).astype(dtype)
-        xv = sv * (jnp.asarray(chol) @ n[1:3])
-        xw = sw * (jnp.asarray(chol) @ n[3:5])
-        return jnp.concatenate([(su * n[0])[None], xv, xw])
+        chol = jnp.asarray(np.linalg.cholesky(_P2), dtype)
+        return jnp.concatenate([(su * n[0])[None], sv * (chol @ n[1:3]), sw * (chol @ n[3:5])])
 
     def update(self, memory, k, t, dt):
-        dtype = memory.dtype
-        n = self._noise(k.astype(jnp.uint32) + 1, dtype)
-        eps = dt * self.airspeed / self.length  # dt / tau of each axis
-        a = jnp.exp(-eps[0])
-        u = a * memory[0] + self.sigma[0] * jnp.sqrt(-jnp.expm1(-2 * eps[0])) * n[0]
-        v = _second_order(memory[1:3], eps[1], self.sigma[1], n[1:3])
-        w = _second_order(memory[3:5], eps[2], self.sigma[2], n[3:5])
-        return jnp.concatenate([u[None], v, w])
+        if self.noise is None:
+            raise ValueError("Dryden.update: prepare(t0, dt, steps) the model for its flight first")
+        hold = self.hold(dt)
+        m = jnp.clip((k + 1) // hold - 1, 0, self.noise.shape[0] - 1)
+        n = jax.lax.dynamic_index_in_dim(self.noise, m, keepdims=False)
+        c, x = self.coef, memory
+        u = c[0] * x[0] + c[1] * n[0]
+        new = [u]
+        for axis in (1, 2):  # v, w: x' = Phi x + L n
+            o = 2 + 5 * (axis - 1)
+            x1, x2 = x[2 * axis - 1], x[2 * axis]
+            n1, n2 = n[2 * axis - 1], n[2 * axis]
+            decay, eps, l11, l21, l22 = (c[o + i] for i in range(5))
+            new += [decay * x1 + l11 * n1, decay * (eps * x1 + x2) + l21 * n1 + l22 * n2]
+        # An update at the end of every hold-th step; a select, cheaper than a branch here.
+        return jnp.where((k + 1) % hold == 0, jnp.stack(new), x)
 
     def __call__(self, memory, t, pos):
-        u = memory[0]
-        v = _C2[0] * memory[1] + _C2[1] * memory[2]
-        w = _C2[0] * memory[3] + _C2[1] * memory[4]
-        mx, my = self.mean[0], self.mean[1]
-        horizontal = mx * mx + my * my
-        calm = horizontal == 0
-        norm = jnp.sqrt(jnp.where(calm, 1.0, horizontal))
-        cx = jnp.where(calm, 1.0, mx / norm)
-        sy = jnp.where(calm, 0.0, my / norm)
+        x, c = memory, self.coef
+        u = x[0]
+        v = _C2[0] * x[1] + _C2[1] * x[2]
+        w = _C2[0] * x[3] + _C2[1] * x[4]
+        cx, sy = c[12], c[13]  # the longitudinal axis, horizontal
         return self.mean + jnp.stack([cx * u - sy * v, sy * u + cx * v, w])
 
 
-def _second_order(x: Array, eps: Array, sigma: Array, n: Array) -> Array:
-    """One exact step of the scaled state of (1 + sqrt(3) tau s) / (1 + tau s)^2 (a cascade
-    of two lags), eps = dt / tau: x' = Phi x + L n, Q = L L^T = P - Phi P Phi^T."""
-    decay = jnp.exp(-eps)
-    x1 = decay * x[0]
-    x2 = decay * (eps * x[0] + x[1])
+def _coefficients(model: Dryden, h: Array) -> Array:
+    """(14,) the update's coefficients for an interval h: u's decay and noise gain; for v
+    and w, e^-eps, eps and the Cholesky factor of the step's covariance (times sigma); the
+    cosine and sine of the mean wind's heading."""
+    eps = h * model.airspeed / model.length  # h / tau of each axis
+    a = jnp.exp(-eps[0])
+    parts = [a, model.sigma[0] * jnp.sqrt(-jnp.expm1(-2 * eps[0]))]
+    for axis in (1, 2):
+        decay, l11, l21, l22 = _second_order(eps[axis])
+        sigma = model.sigma[axis]
+        parts += [decay, eps[axis], sigma * l11, sigma * l21, sigma * l22]
+    mx, my = model.mean[0], model.mean[1]
+    horizontal = mx * mx + my * my
+    calm = horizontal == 0
+    norm = jnp.sqrt(jnp.where(calm, 1.0, horizontal))
+    parts += [jnp.where(calm, 1.0, mx / norm), jnp.where(calm, 0.0, my / norm)]
+    return jnp.stack(parts)
+
+
+def _second_order(eps: Array) -> tuple[Array, Array, Array, Array]:
+    """e^-eps and the Cholesky factor (l11, l21, l22) of Q = P - Phi P Phi^T for one exact
+    step of the scaled state of (1 + sqrt(3) tau s) / (1 + tau s)^2 (a cascade of two lags,
+    Phi = e^-eps [[1, 0], [eps, 1]]), eps = h / tau, per unit sigma^2."""
     e2 = jnp.exp(-2 * eps)
     one_minus = -jnp.expm1(-2 * eps)
     q11 = one_minus / 2
@@ -233,7 +310,7 @@ def _second_order(x: Array, eps: Array, sigma: Array, n: Array) -> Array:
     l11 = jnp.sqrt(q11)
     l21 = q12 / l11
     l22 = jnp.sqrt(jnp.maximum(q22 - l21 * l21, 0.0))  # O(eps^3): rounding may cross zero
-    return jnp.stack([x1 + sigma * l11 * n[0], x2 + sigma * (l21 * n[0] + l22 * n[1])])
+    return jnp.exp(-eps), l11, l21, l22
 
 
 def dryden(
@@ -245,6 +322,7 @@ def dryden(
     altitude: float = 20 * FOOT,
     airspeed: float | None = None,
     key: Any = 0,
+    rate: float = 50.0,
     dtype: Any = None,
 ) -> Dryden:
     """Dryden turbulence from a level or from given intensities.
@@ -261,6 +339,7 @@ def dryden(
         or the level's W20 where that is larger (turbulence in calm air keeps the time scales
         of its level), at least 1 m/s.
       key: an int seed or a PRNG key.
+      rate: updates of the filters per second, Hz (default 50; at most one per step).
       dtype: of the leaves (default: jax's default float).
     """
     dtype = dtype or jnp.asarray(0.0).dtype
@@ -284,6 +363,8 @@ def dryden(
         raise ValueError("give a turbulence level, or both sigma and length")
     if airspeed is None:
         airspeed = max(float(np.linalg.norm(mean)), reference, 1.0)
+    if not (math.isfinite(rate) and rate > 0):
+        raise ValueError(f"rate must be a positive number of updates per second, got {rate!r}")
     if isinstance(key, (int, np.integer)):
         key = jax.random.PRNGKey(int(key))
     elif jnp.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key):
@@ -294,6 +375,7 @@ def dryden(
         length=jnp.asarray(length, dtype),
         airspeed=jnp.asarray(airspeed, dtype),
         key=jnp.asarray(key, jnp.uint32),
+        rate=float(rate),
     )
 
 
@@ -330,7 +412,7 @@ def sample_wind(
 ) -> Array:
     """(steps, 3) air velocity that a rollout's steps 0 .. steps - 1 see at their start, at a
     fixed position (the record of a model: spectra, plots)."""
-    wind = as_wind(wind)
+    wind = for_step(as_wind(wind), dt)
     dtype = jax.tree.leaves(wind)[0].dtype if jax.tree.leaves(wind) else jnp.asarray(0.0).dtype
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.asarray(0.0).dtype
@@ -345,9 +427,28 @@ def _sample(wind, dt, t0, pos, steps):
         t = t0 + k.astype(dt.dtype) * dt
         return wind.update(memory, k, t, dt), wind(memory, t, pos)
 
+    wind = wind.prepare(t0, dt, steps)
     return jax.lax.scan(one, wind.init(t0), jnp.arange(steps))[1]
 
 
 def wind_axes(wind: Wind) -> Any:
     """vmap in_axes of a wind model's leaves (see `Wind.axes`)."""
     return wind.axes()
+
+
+def for_step(wind: Wind | None, dt: Any) -> Wind | None:
+    """The model with its update intervals set for the step dt (see `Dryden.for_step`)."""
+    if isinstance(wind, Dryden):
+        return wind.for_step(dt)
+    if isinstance(wind, WindSum):
+        return WindSum(tuple(for_step(p, dt) for p in wind.parts))
+    return wind
+
+
+def batched_leaves(wind: Wind | None) -> tuple[bool, ...]:
+    """For each leaf of a wind model (in `jax.tree.leaves` order), whether it carries a
+    leading batch axis."""
+    if wind is None:
+        return ()
+    axes = jax.tree.structure(wind).flatten_up_to(wind.axes())
+    return tuple(a == 0 for a in axes)

@@ -12,6 +12,7 @@ from jaxquad.fast.derivative import with_derivatives_of
 from jaxquad.fast.policy import BatchLastPolicy, BatchLastWind
 from jaxquad.fast.scan import LANES, params_axes, scan_rollout, wrench_depends_on_state
 from jaxquad.multirotor.params import Params, leaf_ndims
+from jaxquad.wind import batched_leaves
 
 Array = jax.Array
 
@@ -159,7 +160,7 @@ def blocked_rollout(
     batched = {k: getattr(params, k) for k in leaf_ndims() if getattr(axes, k) == 0}
     # The wind's leaves with a batch axis are cut into blocks with the vehicles.
     wind_leaves, wind_tree = jax.tree.flatten(wind)
-    wind_batched = [a == 0 for a in _wind_axes(wind)]
+    wind_batched = batched_leaves(wind)
     per_vehicle_wind = [x for x, b in zip(wind_leaves, wind_batched, strict=True) if b]
     inputs = (
         batched,
@@ -219,12 +220,3 @@ def blocked_rollout(
 
     out = jax.lax.map(one_block, jax.tree.map(split, inputs))
     return jax.tree.map(lambda x: x.reshape((blocks * chunk,) + x.shape[2:])[:n], out)
-
-
-def _wind_axes(wind) -> list:
-    """0 or None for each leaf of a wind model (none for calm air)."""
-    if wind is None:
-        return []
-    from jaxquad.wind import wind_axes
-
-    return jax.tree.leaves(wind_axes(wind), is_leaf=lambda x: x is None)

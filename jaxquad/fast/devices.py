@@ -59,11 +59,10 @@ def over_devices(run, mesh, axes, params, state0, commands, policy, wind=None):
     if wind is None:
         wind_specs = None
     else:
-        from jaxquad.wind import wind_axes
+        from jaxquad.wind import batched_leaves
 
-        flags = jax.tree.leaves(wind_axes(wind), is_leaf=lambda x: x is None)
         wind_specs = jax.tree.unflatten(
-            jax.tree.structure(wind), [split if a == 0 else whole for a in flags]
+            jax.tree.structure(wind), [split if b else whole for b in batched_leaves(wind)]
         )
     in_specs = (
         param_specs,

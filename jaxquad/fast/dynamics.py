@@ -149,6 +149,8 @@ def packed_step(
         if per_stage:
             command = _keep(command)
         air = air_fn(tt, stage)
+        if air is not None:  # computed once per stage, not in every kernel that reads it
+            air = _keep(air)
         return pack(stage_derivative(params, inv_inertia, stage, command, air, True)), command
 
     new, command = rk_step(field, x, t, dt, method, between=_keep)

@@ -131,17 +131,26 @@ class BatchLastWind:
     def of(cls, wind: Any) -> BatchLastWind:
         """The wrapper of a batch-first model (`jaxquad.wind.wind_axes` finds its batched
         leaves), with the batched leaves moved to the last axis."""
-        from jaxquad.wind import wind_axes
+        from jaxquad.wind import batched_leaves
 
-        axes = jax.tree.leaves(wind_axes(wind), is_leaf=lambda x: x is None)
         leaves, tree = jax.tree.flatten(wind)
-        flags = tuple(a == 0 for a in axes)
+        flags = batched_leaves(wind)
         moved = [jnp.moveaxis(x, 0, -1) if b else x for x, b in zip(leaves, flags, strict=True)]
         return cls(jax.tree.unflatten(tree, moved), flags)
 
     def _axes(self):
         tree = jax.tree.structure(self.wind)
         return jax.tree.unflatten(tree, [-1 if b else None for b in self.batched])
+
+    def prepare(self, t0, dt, steps):
+        if not any(self.batched):
+            wind = self.wind.prepare(t0, dt, steps)
+            return BatchLastWind(wind, (False,) * len(jax.tree.leaves(wind)))
+        # Per vehicle: every leaf of the prepared model then carries the vehicles.
+        wind = jax.vmap(lambda w: w.prepare(t0, dt, steps), in_axes=(self._axes(),), out_axes=-1)(
+            self.wind
+        )
+        return BatchLastWind(wind, (True,) * len(jax.tree.leaves(wind)))
 
     def init(self, t0):
         if not any(self.batched):

@@ -108,6 +108,8 @@ def scan_rollout(
 
         return advance_in
 
+    if wind is not None:
+        wind = wind.prepare(t0, dt, steps)
     wind_memory0 = () if wind is None else wind.init(t0)
 
     # Every value a step uses is an argument (see `differentiated_by_split`).

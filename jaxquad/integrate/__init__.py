@@ -30,7 +30,7 @@ from jaxquad.multirotor.dynamics import inverse_inertia
 from jaxquad.multirotor.params import Params
 from jaxquad.multirotor.policy import Policy, as_policy
 from jaxquad.multirotor.state import EulerState, State
-from jaxquad.wind import Wind, as_wind
+from jaxquad.wind import Wind, as_wind, for_step
 
 __all__ = [
     "COMPILER_OPTIONS",
@@ -109,9 +109,10 @@ def step(
         def fn(tt, s):
             return held
 
-    air = as_wind(wind)
+    air = for_step(as_wind(wind), dt)
     if air is None:
         return _fast.plain_step(params, inverse_inertia(params), state, fn, t, dt, method_)
+    air = air.prepare(t, dt, 1)
     air_memory = air.init(t)
 
     def air_fn(tt, s):
@@ -181,7 +182,7 @@ def rollout(
       `is_finite` flags it.
     """
     policy, cmd, steps = _policy_or_commands("rollout", commands, steps, save, time_axis=0)
-    air = as_wind(wind)
+    air = for_step(as_wind(wind), dt)
     return _fast.scan_rollout_jit(
         params,
         state0,
@@ -250,7 +251,7 @@ def batch_rollout(
     one device's to rounding (each device's blocks hold fewer vehicles).
     """
     policy, cmd, steps = _policy_or_commands("batch_rollout", commands, steps, save, time_axis=1)
-    air = as_wind(wind)
+    air = for_step(as_wind(wind), dt)
     _xla_flags.warn_if_missing()
     run = functools.partial(
         _fast.run_batch,
