@@ -111,3 +111,16 @@ def test_bad_wind_tables_are_one_line(tmp_path, line, needle):
     path.write_text(f"n = 8\n\n[wind]\n{line}\n")
     rc, _, err = run(["sweep", "--config", path, "--out", tmp_path / "out", "--quiet"])
     assert rc == 2 and needle in err and err.count("\n") == 1, err
+
+
+def test_a_study_vehicle_keeps_its_ground_effect(tmp_path):
+    """ground_effect in a study's [vehicle] table switches the term on for every vehicle and
+    survives the study's TOML round trip."""
+    path = tmp_path / "ground.toml"
+    path.write_text('n = 4\n\n[vehicle]\npreset = "crazyflie"\nrotor_radius = 0.023\n'
+                    "ground_effect = true\n")  # fmt: skip
+    study = sweep.load_study(path)
+    assert sweep.nominal_vehicle(study).terms.ground_effect
+    again = tmp_path / "again.toml"
+    again.write_text(sweep.study_to_toml(study))
+    assert sweep.nominal_vehicle(sweep.load_study(again)).terms.ground_effect

@@ -237,7 +237,8 @@ def _as_float_array(value: Any, key: str, source: str | None) -> np.ndarray:
 
 
 def validate_dict(values: Mapping[str, Any], source: str | None = None) -> dict[str, np.ndarray]:
-    """Check a mapping of parameter-file keys and return float64 arrays with defaults filled.
+    """Check a mapping of parameter-file keys and return float64 arrays with defaults filled
+    (and the switches given, such as ground_effect, as bools).
 
     Raises `UserError` naming `source` and the offending key.
     """
@@ -279,6 +280,9 @@ def validate_dict(values: Mapping[str, Any], source: str | None = None) -> dict[
             raise UserError(f"{_where(source, key)}: expected true or false, got {values[key]!r}")
     if values.get("ground_effect") and not out["rotor_radius"] > 0:
         raise UserError(f"{_where(source, 'ground_effect')}: needs rotor_radius (m)")
+    for key in SWITCH_KEYS:
+        if key in values:
+            out[key] = bool(values[key])
     if not out["rotor_speed_max"] > out["rotor_speed_min"]:
         raise UserError(f"{_where(source, 'rotor_speed_max')}: must exceed rotor_speed_min")
 
@@ -340,8 +344,8 @@ def params_from_dict(
 ) -> Params:
     """Validate a mapping of parameter-file keys and build `Params`."""
     arrays = validate_dict(values, source)
+    switches = {field: arrays.pop(key) for key, field in SWITCH_KEYS.items() if key in arrays}
     if terms is None:
-        switches = {field: bool(values[key]) for key, field in SWITCH_KEYS.items() if key in values}
         terms = Terms(**_term_flags(arrays, Terms()), **switches)
     dtype = jnp.zeros(()).dtype if dtype is None else jnp.dtype(dtype)
     leaves = {k: jnp.asarray(v, dtype=dtype) for k, v in arrays.items()}
@@ -364,6 +368,9 @@ def plain_values(values: Mapping[str, Any]) -> dict[str, Any]:
     rotor directions as integers."""
     out: dict[str, Any] = {}
     for key, value in values.items():
+        if isinstance(value, (bool, np.bool_)):  # a switch (ground_effect)
+            out[key] = bool(value)
+            continue
         arr = np.asarray(value, dtype=np.float64)
         out[key] = [int(v) for v in arr] if key == "rotor_directions" else arr.tolist()
     return out
