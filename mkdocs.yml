@@ -90,6 +90,7 @@ nav:
       - Trajectory tracking: notebooks/03_trajectory_tracking.ipynb
       - System identification: notebooks/04_system_identification.ipynb
       - Car, sizing and motors: notebooks/05_car_sizing_motors.ipynb
+      - Wind: notebooks/06_wind.ipynb
   - API reference:
       - Overview: api/index.md
       - jaxquad: api/jaxquad.md
