@@ -675,6 +675,11 @@ policy = jq.sample_and_hold(jq.make_se3(p), 250.0)
 closed = jq.batch_rollout(batch, s0, policy, 2e-3, steps=steps, save=20)
 closed_split = jq.batch_rollout(batch, s0, policy, 2e-3, steps=steps, save=20, mesh=mesh)
 out["closed_gap"] = gap(closed, closed_split)
+fields = jq.wind.Dryden.per_vehicle(jq.wind.dryden([3.0, 0.0, 0.0], turbulence="moderate"), n)
+windy = jq.batch_rollout(batch, s0, w, 2e-3, save="final", wind=fields)
+windy_split = jq.batch_rollout(batch, s0, w, 2e-3, save="final", wind=fields, mesh=mesh)
+out["wind_gap"] = gap(windy, windy_split)
+out["wind_moved"] = gap(windy, one)
 out["moved"] = float(jnp.max(jnp.abs(closed.pos)))
 
 def loss(b, m):
@@ -699,13 +704,15 @@ print(json.dumps(out))
 def test_batch_rollout_over_several_devices_matches_one_device():
     """On 2 CPU devices, `mesh=`, a `jax.set_mesh` context and an eager state0 placed with a
     NamedSharding split the vehicles over both devices (outputs sharded), with the states of
-    one device to rounding, open and closed loop, and gradients to rounding; a batch that
-    does not split evenly is refused with a message."""
+    one device to rounding, open and closed loop, in turbulence (each vehicle's field from its
+    own key), and gradients to rounding; a batch that does not split evenly is refused with a
+    message."""
     out = child_json(_MESH_CHILD, env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
     assert out["devices"] == 2
     assert out["mesh_sharded"] == 2 and out["eager_sharded"] == 2
-    for key in ("mesh_gap", "eager_gap", "context_gap", "closed_gap"):
+    for key in ("mesh_gap", "eager_gap", "context_gap", "closed_gap", "wind_gap"):
         assert out[key] < 1e-12, (key, out[key])
     assert out["moved"] > 1e-3  # the closed loop did something
+    assert out["wind_moved"] > 1e-4  # each vehicle's turbulence, the same on both devices
     assert out["grad_scale"] > 0 and out["grad_rel"] < 1e-10
     assert "39 vehicles" in out["uneven"] and "2 devices" in out["uneven"]

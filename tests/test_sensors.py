@@ -100,3 +100,21 @@ def test_negative_densities_are_refused():
         sensors.measure_mocap(states, 0, sensors.Mocap(position=float("nan")))
     with pytest.raises(ValueError, match="every must be a positive integer"):
         sensors.measure_imu(p, states, commands, 1e-3, 0, every=0)
+
+
+def test_generated_flights_fly_through_an_imu():
+    """generate_flight(imu=IMU(...)): a noise-free IMU logs the specific force computed from
+    the body wrench (imu=True) to rounding and the true rates; a noisy one adds white noise
+    of its density at the log's rate."""
+    p = jq.preset("crazyflie")
+    truth = jq.generate_flight(p, duration=2.0, rate=200.0, seed=1, imu=True)
+    quiet = jq.generate_flight(
+        p, duration=2.0, rate=200.0, seed=1, imu=sensors.IMU(0.0, 0.0, 0.0, 0.0)
+    )
+    np.testing.assert_allclose(quiet.accel, truth.accel, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(quiet.omega, truth.omega)
+    imu = sensors.IMU(accel_noise=0.02, gyro_noise=1e-3, accel_bias_walk=0.0, gyro_bias_walk=0.0)
+    noisy = jq.generate_flight(p, duration=2.0, rate=200.0, seed=1, imu=imu)
+    np.testing.assert_allclose(np.std(noisy.accel - truth.accel), 0.02 * np.sqrt(200), rtol=0.05)
+    np.testing.assert_allclose(np.std(noisy.omega - truth.omega), 1e-3 * np.sqrt(200), rtol=0.05)
+    np.testing.assert_array_equal(noisy.pos, truth.pos)

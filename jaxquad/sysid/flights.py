@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -236,7 +237,7 @@ def generate_flight(
     excitation: float | Sequence[float] = 1.0,
     box: Sequence[float] = (1.0, 1.0, 0.5),
     yaw_step: float = 1.2,
-    imu: bool = False,
+    imu: Any = False,
     noise: NoiseModel | None = None,
 ) -> FlightLog:
     """A closed-loop flight of `params` with known truth, as a `FlightLog`.
@@ -250,7 +251,9 @@ def generate_flight(
         roll, pitch, yaw).
       box: half-size of the setpoint box around the start (x, y, z), m.
       yaw_step: largest change of the yaw setpoint, rad.
-      imu: also log the accelerometer (ax, ay, az).
+      imu: also log the accelerometer (ax, ay, az): True for the true specific force, or a
+        `jaxquad.sensors.IMU` whose readings (white noise, walking biases, low-pass) replace
+        the logged specific force and body rates, drawn from the key ``PRNGKey(seed + 2)``.
       noise: measurement noise to add (None: a noise-free log).
 
     Returns:
@@ -284,14 +287,22 @@ def generate_flight(
         force, _ = body_wrench(params, rotor, v_body, state.omega)
         return force / params.mass
 
-    accel = jax.vmap(specific_force)(states, w) if imu else None
+    accel = jax.vmap(specific_force)(states, w) if imu is not False else None
+    omega = states.omega
+    if imu is not False and imu is not True:
+        from jaxquad.sensors import IMU, measure_imu
+
+        if not isinstance(imu, IMU):
+            raise TypeError(f"imu must be True, False or a jaxquad.sensors.IMU, got {imu!r}")
+        reading = measure_imu(params, states, w, 1.0 / rate, jax.random.PRNGKey(seed + 2), imu)
+        accel, omega = reading["accel"], reading["gyro"]
     log = FlightLog(
         t=np.asarray(t, np.float64),
         rotor_speed=np.asarray(w, np.float64),
         pos=np.asarray(states.pos, np.float64),
         quat=np.asarray(states.quat, np.float64),
         vel=np.asarray(states.vel, np.float64),
-        omega=np.asarray(states.omega, np.float64),
+        omega=np.asarray(omega, np.float64),
         accel=None if accel is None else np.asarray(accel, np.float64),
         source=f"generate_flight(seed={seed})",
     )
