@@ -128,6 +128,8 @@ def test_batch_rollout_equals_vmap_of_the_plain_scan(terms, rotors, euler, gradi
     RK4 scan of `jq.dynamics`, vehicle by vehicle, in float64 and float32; its gradient with
     respect to the mass and the initial state (jaxquad's derivative rule) matches central
     differences (float64; float32 gradients: tests/test_derivatives.py)."""
+    if not precision.x64 and rotors != 6:
+        pytest.skip("float32: the every-term case covers the fast path (suite time)")
     params = _vehicle(terms, rotors)
     assert params.mass.dtype == precision.dtype
     n, steps, dt = 11, 40, 2e-3

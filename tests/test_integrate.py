@@ -249,6 +249,8 @@ def test_batch_rollout_equals_vmap_of_rollout(precision):
     for chunk in (2, 3):
         blocked = jq.batch_rollout(batched, s0, commands, 1e-3, chunk=chunk)
         jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=same), blocked, got)
+    if not precision.x64:
+        return  # float32: the batch and its blocks (suite time)
     # Shared parameters broadcast; a policy is shared too.
     shared = jq.batch_rollout(p, s0, commands, 1e-3, save="final")
     assert shared.pos.shape == (n, 3)

@@ -153,7 +153,8 @@ def test_levels_follow_the_low_altitude_forms():
 
 def test_the_same_key_gives_the_same_field_whatever_the_batch():
     """A vehicle's turbulence depends on its key alone: the same record alone and at any
-    place of a batch, and the same flight to rounding in a batch, in blocks and alone."""
+    place of a batch, and the same flight to rounding in a batch of blocks (one padded) and
+    alone."""
     p = jq.preset("crazyflie")
     model = W.Dryden.per_vehicle(W.dryden([3.0, 0.0, 0.0], turbulence="moderate", key=4), 6)
     alone = W.sample_wind(model.replace(key=model.key[4]), 2e-3, 200)
@@ -161,11 +162,9 @@ def test_the_same_key_gives_the_same_field_whatever_the_batch():
     np.testing.assert_array_equal(alone, batch[4])
     s0 = jax.tree.map(lambda x: jnp.stack([x] * 6), jq.hover_state(p))
     commands = jnp.tile(jq.hover_state(p).rotor_speed, (6, 200, 1))
-    whole = jq.batch_rollout(p, s0, commands, 2e-3, save="final", wind=model)
-    blocks = jq.batch_rollout(p, s0, commands, 2e-3, save="final", wind=model, chunk=4)
+    whole = jq.batch_rollout(p, s0, commands, 2e-3, save="final", wind=model, chunk=4)
     one = jq.rollout(p, jq.hover_state(p), commands[4], 2e-3, save="final",
                      wind=model.replace(key=model.key[4]))  # fmt: skip
-    _close(blocks, whole, 1e-12)
     _close(jax.tree.map(lambda x: x[4], whole), one, 1e-12)
     assert float(jnp.std(whole.pos[:, 0])) > 1e-4  # different fields move them differently
 

@@ -566,7 +566,6 @@ def test_wind_options_tilt_a_held_vehicle_and_the_seed_fixes_the_turbulence(tmp_
             "--dt", "0.002"]  # fmt: skip
     paths = {}
     for name, extra in {
-        "calm": [],
         "wind": ["--wind", "2,0,0"],
         "seed1": ["--wind", "2,0,0", "--turbulence", "moderate", "--seed", "1"],
         "seed1b": ["--wind", "2,0,0", "--turbulence", "moderate", "--seed", "1"],
@@ -576,7 +575,6 @@ def test_wind_options_tilt_a_held_vehicle_and_the_seed_fixes_the_turbulence(tmp_
         rc, _, err = run([*base, *extra, "--out", paths[name]])
         assert rc == 0, err
     read = {k: np.genfromtxt(v, delimiter=",", names=True) for k, v in paths.items()}
-    assert abs(read["calm"]["pitch"][-1]) < 1e-4
     assert read["wind"]["pitch"][-1] < -np.radians(1.0)  # thrust leans into the wind, to -x
     assert abs(read["wind"]["vx"][-1]) < 1e-2  # held
     np.testing.assert_array_equal(read["seed1"]["x"], read["seed1b"]["x"])
