@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import sys
 import time
@@ -23,17 +21,7 @@ import jax
 import jax.numpy as jnp
 
 import jaxquad as jq
-
-
-def _cpu() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+from jaxquad.bench import machine_info
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -94,10 +82,8 @@ def main(argv: list[str] | None = None) -> int:
             jax.block_until_ready(compiled[key](*inputs))
             times[key].append(time.perf_counter() - t)
     out = {
-        "cpu": _cpu(),
-        "cores": os.cpu_count(),
+        **machine_info(),
         "devices": jax.local_device_count(),
-        "jax": jax.__version__,
         "n": n,
         "steps": steps,
         "repeats": args.repeats,

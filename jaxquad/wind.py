@@ -42,7 +42,7 @@ __all__ = [
     "dryden",
     "dryden_psd",
     "sample_wind",
-    "wind_axes",
+    "combine",
     "batched_leaves",
     "for_step",
 ]
@@ -121,6 +121,12 @@ class Gust(Wind):
     amplitude: Array
     NDIMS = {"start": 0, "duration": 0, "amplitude": 1}
 
+    @classmethod
+    def from_values(cls, values: Any, dtype: Any = None) -> Gust:
+        """The gust of (t0, duration, vx, vy, vz) (`--gust`, a study's `[wind] gust`)."""
+        t0, duration, *peak = values
+        return cls(jnp.asarray(t0, dtype), jnp.asarray(duration, dtype), jnp.asarray(peak, dtype))
+
     def __call__(self, memory, t, pos):
         phase = (t - self.start) / self.duration
         inside = (phase >= 0) & (phase <= 1)
@@ -161,7 +167,7 @@ _C2 = (math.sqrt(3.0), 1.0 - math.sqrt(3.0))
 
 @pytree_dataclass
 class Dryden(Wind):
-    """Dryden turbulence about a mean wind, generated inside the scan from a PRNG key.
+    """Dryden turbulence about a mean wind, from a PRNG key; its filters run in the scan.
 
     The longitudinal component u (along the horizontal mean wind; +x when there is none),
     the lateral v (horizontal, to its left) and the vertical w are white noise through the
@@ -361,6 +367,15 @@ def dryden(
         reference = w20
     elif sigma is None or length is None:
         raise ValueError("give a turbulence level, or both sigma and length")
+    for name, value, low in (("sigma", sigma, 0.0), ("length", length, None)):
+        value = np.asarray(value, float)
+        if value.shape != (3,) or not np.all(np.isfinite(value)):
+            raise ValueError(f"{name} must be three finite numbers (u, v, w), got {value!r}")
+        if np.any(value <= 0) if low is None else np.any(value < low):
+            bound = "positive" if low is None else "non-negative"
+            raise ValueError(f"{name} must be {bound}, got {value.tolist()}")
+    if airspeed is not None and not (math.isfinite(airspeed) and airspeed > 0):
+        raise ValueError(f"airspeed must be a positive speed, got {airspeed!r}")
     if airspeed is None:
         airspeed = max(float(np.linalg.norm(mean)), reference, 1.0)
     if not (math.isfinite(rate) and rate > 0):
@@ -431,9 +446,12 @@ def _sample(wind, dt, t0, pos, steps):
     return jax.lax.scan(one, wind.init(t0), jnp.arange(steps))[1]
 
 
-def wind_axes(wind: Wind) -> Any:
-    """vmap in_axes of a wind model's leaves (see `Wind.axes`)."""
-    return wind.axes()
+def combine(parts: Any) -> Wind | None:
+    """The sum of some wind models: None for none, the model itself for one."""
+    parts = tuple(parts)
+    if not parts:
+        return None
+    return parts[0] if len(parts) == 1 else WindSum(parts)
 
 
 def for_step(wind: Wind | None, dt: Any) -> Wind | None:

@@ -3,57 +3,36 @@ and the keys checked at the boundary."""
 
 import numpy as np
 import pytest
-from helpers import run
+from helpers import run, small_study
 
 from jaxquad import sweep
 from jaxquad.sweep.sampling import sample_vehicles
 
-WINDY = """
-n = {n}
-seed = 3
-duration = 1.5
-dt = 0.002
-precision = "float32"
 
-[vehicle]
-preset = "crazyflie"
-
-[controller]
-name = "se3"
-rate = 500.0
-
-[spread]
-mass = 0.0
-
-[initial]
-tilt = 0.0
-yaw = 0.0
-rate = 0.0
-velocity = 0.0
-
-[criteria]
-hold = 0.3
-
-[output]
-trace_rate = 0.0
-
-[wind]
-mean = [3.0, 0.0, 0.0]
-speed_spread = 1.0
-direction = "{direction}"
-turbulence = "{turbulence}"
-{gust}
-"""
-
-
-def _study(tmp_path, n=48, direction="random", turbulence="none", gust=""):
-    path = tmp_path / f"windy-{n}-{direction}-{turbulence}.toml"
-    path.write_text(WINDY.format(n=n, direction=direction, turbulence=turbulence, gust=gust))
-    return path
+def _study(tmp_path, n=48, direction="random", turbulence="none", gust=()):
+    """The small study without parameter spread or disturbed start, in a wind of 3 +- 1 m/s
+    (its file, written with a [wind] table, is read back through load_study)."""
+    return small_study(
+        tmp_path,
+        n=n,
+        seed=3,
+        duration=1.5,
+        spread={},
+        tilt=0.0,
+        yaw=0.0,
+        rate=0.0,
+        velocity=0.0,
+        trace_rate=0.0,
+        wind_mean=[3.0, 0.0, 0.0],
+        wind_speed_spread=1.0,
+        wind_direction=direction,
+        turbulence=turbulence,
+        gust=list(gust),
+    )
 
 
 def test_wind_draws_and_round_trip(tmp_path):
-    study = sweep.load_study(_study(tmp_path, n=4000, gust="gust = [0.5, 0.2, 0.0, 1.0, 0.0]"))
+    study = sweep.load_study(_study(tmp_path, n=4000, gust=(0.5, 0.2, 0.0, 1.0, 0.0)))
     assert study.has_wind and study.gust == (0.5, 0.2, 0.0, 1.0, 0.0)
     again = tmp_path / "again.toml"
     again.write_text(sweep.study_to_toml(study))

@@ -149,6 +149,14 @@ def test_levels_follow_the_low_altitude_forms():
     assert float(model.airspeed) == pytest.approx(15 * 0.514444)  # calm air: the level's W20
     with pytest.raises(ValueError, match="unknown turbulence level 'strong'"):
         W.dryden(turbulence="strong")
+    with pytest.raises(ValueError, match="sigma must be non-negative"):
+        W.dryden(sigma=[1.0, -1.0, 1.0], length=[10.0, 10.0, 5.0])
+    with pytest.raises(ValueError, match="length must be positive"):
+        W.dryden(sigma=[1.0, 1.0, 1.0], length=[10.0, 0.0, 5.0])
+    with pytest.raises(ValueError, match="sigma must be three finite numbers"):
+        W.dryden(sigma=[1.0, 1.0], length=[10.0, 10.0, 5.0])
+    with pytest.raises(ValueError, match="airspeed must be a positive speed"):
+        W.dryden(turbulence="light", airspeed=-2.0)
 
 
 def test_the_same_key_gives_the_same_field_whatever_the_batch():
@@ -194,18 +202,26 @@ def test_gradient_with_respect_to_the_mean_wind_matches_central_differences():
         np.testing.assert_allclose(grad @ direction, (up - down) / (2 * h), rtol=1e-6)
 
 
-def test_a_wind_function_of_time_and_position():
-    """A wind that grows with height: drag on a climbing vehicle sees it at each stage."""
-    p = jq.preset("seed004").replace(drag=jnp.array([0.3, 0.3, 0.3]))
-    s0 = jq.hover_state(p)
-    commands = jnp.tile(s0.rotor_speed * 1.02, (400, 1))
+def test_a_wind_function_of_time_and_position_is_evaluated_at_every_stage():
+    """Level at hover thrust with linear drag d at height h, in the air w(t, pos) =
+    (a t, c z, 0): m dv/dt = -d (v - w), so v_x = a t - (a m / d) (1 - exp(-d t / m)) and
+    v_y = c h (1 - exp(-d t / m)); RK4 holds them to its own accuracy only if the function
+    is evaluated at every stage with each stage's time and position."""
+    d, a, c, h = 0.3, 0.8, 0.5, 2.0
+    p = jq.preset("seed004").replace(drag=jnp.array([d, d, d]))
+    s0 = jq.hover_state(p).replace(pos=jnp.array([0.0, 0.0, h]))
+    steps, dt = 1500, 1e-3
 
-    def shear(t, pos):
-        return jnp.stack([0.5 * pos[2] + 0.1 * t, 0.0 * t, 0.0 * t])
+    def air(t, pos):
+        return jnp.stack([a * t, c * pos[2], 0.0 * t])
 
-    out = jq.rollout(p, s0, commands, 1e-3, save="final", wind=shear)
-    const = jq.rollout(p, s0, commands, 1e-3, save="final", wind=[0.0, 0.0, 0.0])
-    assert float(out.vel[0]) > 1e-4 and float(const.vel[0]) == 0.0
+    out = jq.rollout(p, s0, jnp.tile(s0.rotor_speed, (steps, 1)), dt, save=100, wind=air)
+    t = np.arange(0, steps + 1, 100) * dt
+    m = float(p.mass)
+    decay = 1 - np.exp(-d * t / m)
+    np.testing.assert_allclose(out.vel[:, 0], a * t - a * m / d * decay, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(out.vel[:, 1], c * h * decay, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(out.pos[:, 2], h, rtol=0, atol=1e-12)
 
 
 def _gain(radius, z):

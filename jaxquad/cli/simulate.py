@@ -239,13 +239,8 @@ def _wind(args: argparse.Namespace, dtype):
     elif args.wind is not None:
         parts.append(air.ConstantWind(jnp.asarray(mean, dtype)))
     if args.gust is not None:
-        t0, duration, *peak = args.gust
-        parts.append(
-            air.Gust(jnp.asarray(t0, dtype), jnp.asarray(duration, dtype), jnp.asarray(peak, dtype))
-        )
-    if not parts:
-        return None
-    return parts[0] if len(parts) == 1 else air.WindSum(tuple(parts))
+        parts.append(air.Gust.from_values(args.gust, dtype))
+    return air.combine(parts)
 
 
 # --------------------------------------------------------------------------- closed loop

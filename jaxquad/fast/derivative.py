@@ -14,6 +14,7 @@ from jax.custom_derivatives import SymbolicZero
 from jaxquad.fast.components import split_components
 from jaxquad.multirotor.params import Params
 from jaxquad.multirotor.policy import Policy
+from jaxquad.wind import WindField
 
 Array = jax.Array
 
@@ -36,8 +37,6 @@ def derivative_rule(
     vehicle."""
     if derivative not in DERIVATIVES:
         raise ValueError(f"derivative must be one of {', '.join(DERIVATIVES)}, got {derivative!r}")
-    from jaxquad.wind import WindField
-
     field = wind if isinstance(wind, WindField) else None
     if policy is None and field is None:  # commands, a wind model: nothing to close over
         return "recompute" if derivative == "auto" else derivative

@@ -11,6 +11,7 @@ import numpy as np
 
 from jaxquad.fast.scan import params_axes
 from jaxquad.multirotor.params import Params, leaf_ndims
+from jaxquad.wind import batched_leaves
 
 Array = jax.Array
 
@@ -59,8 +60,6 @@ def over_devices(run, mesh, axes, params, state0, commands, policy, wind=None):
     if wind is None:
         wind_specs = None
     else:
-        from jaxquad.wind import batched_leaves
-
         wind_specs = jax.tree.unflatten(
             jax.tree.structure(wind), [split if b else whole for b in batched_leaves(wind)]
         )

@@ -13,6 +13,7 @@ from jax.extend.core import Literal
 
 from jaxquad._pytree import pytree_dataclass, static_field
 from jaxquad.multirotor.policy import Policy
+from jaxquad.wind import batched_leaves
 
 Array = jax.Array
 
@@ -129,10 +130,8 @@ class BatchLastWind:
 
     @classmethod
     def of(cls, wind: Any) -> BatchLastWind:
-        """The wrapper of a batch-first model (`jaxquad.wind.wind_axes` finds its batched
-        leaves), with the batched leaves moved to the last axis."""
-        from jaxquad.wind import batched_leaves
-
+        """The wrapper of a batch-first model (`jaxquad.wind.batched_leaves` finds its
+        batched leaves), with the batched leaves moved to the last axis."""
         leaves, tree = jax.tree.flatten(wind)
         flags = batched_leaves(wind)
         moved = [jnp.moveaxis(x, 0, -1) if b else x for x, b in zip(leaves, flags, strict=True)]

@@ -131,11 +131,8 @@ def study_wind(study: Study, inputs: dict[str, Array], dtype: Any) -> Any:
             )
         ]
     if study.gust:
-        t0, duration, *peak = study.gust
-        parts.append(
-            air.Gust(jnp.asarray(t0, dtype), jnp.asarray(duration, dtype), jnp.asarray(peak, dtype))
-        )
-    return parts[0] if len(parts) == 1 else air.WindSum(tuple(parts))
+        parts.append(air.Gust.from_values(study.gust, dtype))
+    return air.combine(parts)
 
 
 def reference_trajectory(study: Study, dtype: Any = None) -> Any:
