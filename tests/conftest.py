@@ -2,12 +2,26 @@
 with the `precision` fixture."""
 
 import dataclasses
+import os
+from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import pytest
+# One persistent compilation cache for the run's workers and the processes the tests start:
+# many tests compile the same programs, and compiling is most of the suite's time.
+os.environ.setdefault(
+    "JAX_COMPILATION_CACHE_DIR", str(Path(__file__).parent.parent / ".pytest_cache" / "jax")
+)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update(
+    "jax_persistent_cache_min_compile_time_secs",
+    float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]),
+)
 
 
 @dataclasses.dataclass(frozen=True)
