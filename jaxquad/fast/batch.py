@@ -43,10 +43,12 @@ def block_rollout(
     memory,
     derivative,
     rule,
+    policy_batched=(),
 ):
     """One block of vehicles in the component-first layout (leading batch axis in and out).
     derivative: the block is traced for its derivatives (see `run_batch`); rule: the
-    derivative strategy ("recompute" or "direct")."""
+    derivative strategy ("recompute" or "direct"); policy_batched: the policy's leaves that
+    carry the vehicles."""
     # Inside the scan every array is component-first with the vehicles on the last axis, so
     # each component is a contiguous row of vehicles and the step vectorises across them.
     state = jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), state0)
@@ -54,7 +56,13 @@ def block_rollout(
         commands = jnp.moveaxis(jnp.asarray(commands), 0, -1)  # (T, R, N)
     if policy is not None:
         dtype = state0.pos.dtype
-        policy = BatchLastPolicy.of(policy, state, jnp.asarray(t0, dtype), jnp.asarray(dt, dtype))
+        policy = BatchLastPolicy.of(
+            policy,
+            state,
+            jnp.asarray(t0, dtype),
+            jnp.asarray(dt, dtype),
+            policy_batched or None,
+        )
     out = scan_rollout(
         to_batch_last(params),
         state,
@@ -81,13 +89,30 @@ def block_rollout(
     return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), out)
 
 
+def _per_vehicle(tree, flags):
+    """The leaves of `tree` that `flags` marks as carrying the vehicles, and the function
+    that puts a block of them back in the tree."""
+    leaves, structure = jax.tree.flatten(tree)
+    flags = tuple(flags) or (False,) * len(leaves)
+    picked = [x for x, b in zip(leaves, flags, strict=True) if b]
+
+    def rebuild(block):
+        it = iter(block)
+        return jax.tree.unflatten(
+            structure, [next(it) if b else x for x, b in zip(leaves, flags, strict=True)]
+        )
+
+    return picked, rebuild
+
+
 # Reverse mode prefers wide blocks (benchmarks/RESULTS.md), and storing each step's state
 # costs the same memory whatever the blocks, so derivatives run in blocks of at least this.
 DERIVATIVE_CHUNK = 4096
 
 
 @functools.partial(
-    jax.jit, static_argnames=("method", "save", "steps", "chunk", "memory", "derivative")
+    jax.jit,
+    static_argnames=("method", "save", "steps", "chunk", "memory", "derivative", "policy_batched"),
 )
 def run_batch(
     params,
@@ -104,9 +129,16 @@ def run_batch(
     chunk,
     memory,
     derivative,
+    policy_batched=(),
 ):
     run = functools.partial(
-        blocked_rollout, method=method, save=save, steps=steps, memory=memory, rule=derivative
+        blocked_rollout,
+        method=method,
+        save=save,
+        steps=steps,
+        memory=memory,
+        rule=derivative,
+        policy_batched=policy_batched,
     )
     if derivative == "direct":
         return run(params, state0, commands, policy, dt, t0, wind, chunk=chunk)
@@ -135,6 +167,7 @@ def blocked_rollout(
     rule="recompute",
     in_place=False,
     derivative=False,
+    policy_batched=(),
 ):
     """Blocks of `chunk` vehicles, one after another, so each block's working set stays in
     cache for the whole scan. Every block holds `chunk` real vehicles (each vehicle's result
@@ -154,30 +187,33 @@ def blocked_rollout(
         memory=memory,
         derivative=derivative,
         rule=rule,
+        policy_batched=policy_batched,
     )
     n = jax.tree.leaves(state0)[0].shape[0]
     axes = params_axes(params)
     batched = {k: getattr(params, k) for k in leaf_ndims() if getattr(axes, k) == 0}
-    # The wind's leaves with a batch axis are cut into blocks with the vehicles.
-    wind_leaves, wind_tree = jax.tree.flatten(wind)
-    wind_batched = batched_leaves(wind)
-    per_vehicle_wind = [x for x, b in zip(wind_leaves, wind_batched, strict=True) if b]
+    # The wind's and the policy's leaves with a batch axis are cut into blocks with the
+    # vehicles.
+    wind_vehicles, wind_of = _per_vehicle(wind, batched_leaves(wind))
+    policy_vehicles, policy_of = _per_vehicle(policy, policy_batched)
     inputs = (
         batched,
         state0,
         None if commands is None else jnp.asarray(commands),
-        per_vehicle_wind,
+        wind_vehicles,
+        policy_vehicles,
     )
 
     def one_block(block):
-        leaves, state, cmd, wind_block = block
-        it = iter(wind_block)
-        wind_of = jax.tree.unflatten(
-            wind_tree,
-            [next(it) if b else x for x, b in zip(wind_leaves, wind_batched, strict=True)],
-        )
+        leaves, state, cmd, wind_block, policy_block = block
         return run(
-            params.replace(**leaves, terms=params.terms), state, cmd, policy, dt, t0, wind_of
+            params.replace(**leaves, terms=params.terms),
+            state,
+            cmd,
+            policy_of(policy_block),
+            dt,
+            t0,
+            wind_of(wind_block),
         )
 
     def padded(x, width):  # copies of the last vehicle up to `width`

@@ -30,6 +30,7 @@ def derivative_rule(
     dt: Any,
     batched: bool,
     wind: Any = None,
+    policy_batched: tuple[bool, ...] = (),
 ) -> str:
     """The derivative strategy of a rollout: "recompute" (jaxquad's rule, see `rollout`) or
     "direct"; "auto" is "direct" only for a policy (or a wind function) that closes over
@@ -43,6 +44,11 @@ def derivative_rule(
     if derivative == "direct":
         return derivative
     one = jax.tree.map(lambda x: x[0], state0) if batched else state0
+    if any(policy_batched):  # one vehicle's policy
+        leaves, tree = jax.tree.flatten(policy)
+        policy = jax.tree.unflatten(
+            tree, [x[0] if b else x for x, b in zip(leaves, policy_batched, strict=True)]
+        )
     dtype = one.pos.dtype
 
     def run(policy, state, t, h):

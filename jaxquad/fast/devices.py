@@ -40,8 +40,9 @@ def batch_mesh(mesh: Any, state0: Any) -> tuple[Any, tuple[str, ...]] | None:
     return sharding.mesh, axes
 
 
-def over_devices(run, mesh, axes, params, state0, commands, policy, wind=None):
-    """`run` under `jax.shard_map`: batched leaves split over `axes`, the rest replicated."""
+def over_devices(run, mesh, axes, params, state0, commands, policy, wind=None, policy_batched=()):
+    """`run` under `jax.shard_map`: batched leaves split over `axes`, the rest replicated
+    (policy_batched: the policy's leaves that carry the vehicles)."""
     from jax.sharding import PartitionSpec
 
     split, whole = PartitionSpec(axes), PartitionSpec()
@@ -63,11 +64,17 @@ def over_devices(run, mesh, axes, params, state0, commands, policy, wind=None):
         wind_specs = jax.tree.unflatten(
             jax.tree.structure(wind), [split if b else whole for b in batched_leaves(wind)]
         )
+    if policy is None or not any(policy_batched):
+        policy_specs = whole
+    else:
+        policy_specs = jax.tree.unflatten(
+            jax.tree.structure(policy), [split if b else whole for b in policy_batched]
+        )
     in_specs = (
         param_specs,
         split,
         whole if commands is None else split,
-        whole,
+        policy_specs,
         whole,
         whole,
         wind_specs,

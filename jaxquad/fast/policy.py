@@ -53,33 +53,70 @@ def depends(fn: Callable[..., Any], args: tuple, on: list[bool]) -> list[bool]:
 @pytree_dataclass
 class BatchLastPolicy(Policy):
     """A per-vehicle policy applied to the component-first batch layout: vmap over the last
-    axis of every state leaf and of the memory leaves that differ between vehicles.
+    axis of every state leaf, of the policy's per-vehicle leaves and of the memory leaves
+    that differ between vehicles.
 
-    shared: for each memory leaf, whether it is the same for every vehicle (it depends on
-    neither the state nor a per-vehicle memory leaf, e.g. the clock of `SampleAndHold`).
-    Such a leaf stays unbatched, so a `lax.cond` on it stays a branch for the whole batch
-    (a held controller is computed only at the steps that sample) instead of becoming a
-    select that computes and discards it for every vehicle at every step.
+    batched: for each leaf of the policy, whether it carries the vehicles (on its last axis;
+    `jaxquad.Policy.axes`). shared: for each memory leaf, whether it is the same for every
+    vehicle (it depends on neither the state nor a per-vehicle leaf, e.g. the clock of
+    `SampleAndHold`). Such a leaf stays unbatched, so a `lax.cond` on it stays a branch for
+    the whole batch (a held controller is computed only at the steps that sample) instead of
+    becoming a select that computes and discards it for every vehicle at every step.
     """
 
     policy: Policy
     shared: tuple[bool, ...] = static_field()
+    batched: tuple[bool, ...] = static_field(default=())
 
     @classmethod
-    def of(cls, policy: Policy, state0: Any, t0: Array, dt: Array) -> BatchLastPolicy:
+    def of(
+        cls,
+        policy: Policy,
+        state0: Any,
+        t0: Array,
+        dt: Array,
+        batched: tuple[bool, ...] | None = None,
+    ) -> BatchLastPolicy:
         """The wrapper of `policy` for a batch-last `state0`, with its shared leaves found
-        from one vehicle's init and update."""
+        from one vehicle's init and update. batched: the policy's leaves that carry the
+        vehicles on their first axis (default: none), moved here to the last."""
+        leaves, tree = jax.tree.flatten(policy)
+        batched = (False,) * len(leaves) if batched is None else tuple(batched)
+        moved = [jnp.moveaxis(x, 0, -1) if b else x for x, b in zip(leaves, batched, strict=True)]
+        policy = jax.tree.unflatten(tree, moved)
+        wrapper = cls(policy, (), batched)
+        one_policy = wrapper._one(policy)
         one = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[:-1], x.dtype), state0)
         n_state = len(jax.tree.leaves(one))
-        batched = depends(lambda s: policy.init(s, t0), (one,), [True] * n_state)
-        memory = jax.eval_shape(policy.init, one, t0)
+        marks = list(batched)
+        init = depends(lambda p, s: p.init(s, t0), (one_policy, one), marks + [True] * n_state)
+        memory = jax.eval_shape(lambda p, s: p.init(s, t0), one_policy, one)
         while True:
-            on = batched + [True] * n_state + [False, False]
-            after = depends(lambda m, s, t, h: policy.update(m, t, s, h), (memory, one, t0, dt), on)
-            grown = [a or b for a, b in zip(batched, after, strict=True)]
-            if grown == batched:
-                return cls(policy, tuple(not b for b in batched))
-            batched = grown
+            on = marks + init + [True] * n_state + [False, False]
+            after = depends(
+                lambda p, m, s, t, h: p.update(m, t, s, h), (one_policy, memory, one, t0, dt), on
+            )
+            grown = [a or b for a, b in zip(init, after, strict=True)]
+            if grown == init:
+                return cls(policy, tuple(not b for b in init), batched)
+            init = grown
+
+    def _one(self, policy):
+        """The shapes of one vehicle's policy (per-vehicle leaves without their last axis)."""
+        leaves, tree = jax.tree.flatten(policy)
+        flags = self.batched or (False,) * len(leaves)
+        return jax.tree.unflatten(
+            tree,
+            [
+                jax.ShapeDtypeStruct(x.shape[:-1], x.dtype) if b else x
+                for x, b in zip(leaves, flags, strict=True)
+            ],
+        )
+
+    def _policy_axes(self):
+        tree = jax.tree.structure(self.policy)
+        flags = self.batched or (False,) * tree.num_leaves
+        return jax.tree.unflatten(tree, [-1 if b else None for b in flags])
 
     def _axes(self, memory):
         flat, tree = jax.tree.flatten(memory)
@@ -87,23 +124,29 @@ class BatchLastPolicy(Policy):
 
     def init(self, state0, t0):
         one = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[:-1], x.dtype), state0)
-        memory = jax.eval_shape(self.policy.init, one, t0)
-        return jax.vmap(lambda s: self.policy.init(s, t0), in_axes=-1, out_axes=self._axes(memory))(
-            state0
-        )
+        memory = jax.eval_shape(lambda p, s: p.init(s, t0), self._one(self.policy), one)
+        return jax.vmap(
+            lambda p, s: p.init(s, t0),
+            in_axes=(self._policy_axes(), -1),
+            out_axes=self._axes(memory),
+        )(self.policy, state0)
 
     def update(self, memory, t, state, dt):
-        def one(m, s):
-            return self.policy.update(m, t, s, dt)
+        def one(p, m, s):
+            return p.update(m, t, s, dt)
 
         axes = self._axes(memory)
-        return jax.vmap(one, in_axes=(axes, -1), out_axes=axes)(memory, state)
+        return jax.vmap(one, in_axes=(self._policy_axes(), axes, -1), out_axes=axes)(
+            self.policy, memory, state
+        )
 
     def __call__(self, memory, t, state):
-        def one(m, s):
-            return self.policy(m, t, s)
+        def one(p, m, s):
+            return p(m, t, s)
 
-        return jax.vmap(one, in_axes=(self._axes(memory), -1), out_axes=-1)(memory, state)
+        return jax.vmap(one, in_axes=(self._policy_axes(), self._axes(memory), -1), out_axes=-1)(
+            self.policy, memory, state
+        )
 
     def per_vehicle(self, memory, n: int):
         """The memory with every leaf carrying the vehicles on its last axis."""

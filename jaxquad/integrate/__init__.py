@@ -28,7 +28,7 @@ from jaxquad.fast import (
 from jaxquad.integrate.rk import TABLEAUS, Tableau, tableau
 from jaxquad.multirotor.dynamics import inverse_inertia
 from jaxquad.multirotor.params import Params
-from jaxquad.multirotor.policy import Policy, as_policy
+from jaxquad.multirotor.policy import Policy, as_policy, policy_batched_leaves
 from jaxquad.multirotor.state import EulerState, State
 from jaxquad.wind import Wind, as_wind, for_step
 
@@ -214,11 +214,16 @@ def batch_rollout(
     derivative: str = "auto",
     mesh: jax.sharding.Mesh | None = None,
     wind: Wind | Array | Callable[[Array, Array], Array] | None = None,
+    policy_axes: Any = None,
 ) -> State | EulerState | tuple[State | EulerState, Any]:
     """`rollout` for N vehicles at once.
 
     Leaves of `state0` carry a leading batch axis N, and so do `commands` ((N, T, R)) when
-    they are an array; a policy is shared by all vehicles. Leaves of `params` may carry the
+    they are an array. A policy flies every vehicle, except for its leaves that carry a
+    leading batch axis N (one value per vehicle: gains, the noise keys of
+    `jaxquad.sensors.Measured`), which `policy_axes` names as `jax.vmap`'s ``in_axes``
+    would (a pytree prefix of the policy, 0 or None; default ``policy.axes()``, which
+    finds the per-vehicle keys of a `Measured` policy). Leaves of `params` may carry the
     batch axis (one parameter set per vehicle) or not (shared). Results equal
     ``jax.vmap(rollout)`` to rounding and carry the batch axis first (then time, for saved
     states).
@@ -252,6 +257,7 @@ def batch_rollout(
     """
     policy, cmd, steps = _policy_or_commands("batch_rollout", commands, steps, save, time_axis=1)
     air = for_step(as_wind(wind), dt)
+    policy_batched = _policy_batched(policy, policy_axes, state0)
     _xla_flags.warn_if_missing()
     run = functools.partial(
         _fast.run_batch,
@@ -260,12 +266,32 @@ def batch_rollout(
         steps=steps,
         chunk=_fast.forward_chunk(chunk),
         memory=bool(return_memory),
-        derivative=_fast.derivative_rule(derivative, policy, state0, t0, dt, True, air),
+        derivative=_fast.derivative_rule(
+            derivative, policy, state0, t0, dt, True, air, policy_batched
+        ),
+        policy_batched=policy_batched,
     )
     placed = _fast.batch_mesh(mesh, state0)
     if placed is not None:
-        run = _fast.over_devices(run, *placed, params, state0, cmd, policy, air)
+        run = _fast.over_devices(run, *placed, params, state0, cmd, policy, air, policy_batched)
     return run(params, state0, cmd, policy, dt, t0, air)
+
+
+def _policy_batched(policy: Policy | None, policy_axes: Any, state0: Any) -> tuple[bool, ...]:
+    """The policy's leaves that carry the vehicles, checked against the batch size."""
+    if policy is None:
+        if policy_axes is not None:
+            raise ValueError("batch_rollout: policy_axes is for a policy, not for commands")
+        return ()
+    flags = policy_batched_leaves(policy, policy_axes)
+    n = jax.tree.leaves(state0)[0].shape[0]
+    for leaf, batched in zip(jax.tree.leaves(policy), flags, strict=True):
+        if batched and (jnp.ndim(leaf) == 0 or jnp.shape(leaf)[0] != n):
+            raise ValueError(
+                f"batch_rollout: a per-vehicle leaf of the policy has shape {jnp.shape(leaf)}, "
+                f"not a leading axis of the {n} vehicles"
+            )
+    return flags if any(flags) else ()
 
 
 def is_finite(state: State | EulerState) -> Array:

@@ -14,10 +14,16 @@ The protocol, for a policy object `p`:
   t; pure, it cannot change the memory.
 
 A plain function ``f(t, state) -> command`` is a policy with no memory (see `as_policy`).
+
+In `jaxquad.batch_rollout` one policy flies every vehicle, unless some of its leaves carry a
+leading batch axis (one value per vehicle: gains, noise keys): ``p.axes()`` says which, as
+`jax.vmap`'s ``in_axes`` would (a pytree prefix of the policy, 0 or None). The default
+asks each field that is itself a policy and shares every other leaf.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -25,7 +31,7 @@ import jax
 
 from jaxquad._pytree import pytree_dataclass, static_field
 
-__all__ = ["Policy", "FunctionPolicy", "as_policy"]
+__all__ = ["Policy", "FunctionPolicy", "as_policy", "policy_batched_leaves"]
 
 Array = jax.Array
 
@@ -45,6 +51,25 @@ class Policy:
     def __call__(self, memory: Any, t: Array, state: Any) -> Array:
         raise NotImplementedError
 
+    def axes(self) -> Any:
+        """vmap axes of the leaves in a batch: 0 for those with a leading batch axis (one
+        value per vehicle), None for those every vehicle shares. The default: the axes of
+        the fields that are policies (a wrapper's inner policy), None for the rest."""
+        if not dataclasses.is_dataclass(self):
+            return None
+        return dataclasses.replace(
+            self,
+            **{
+                f.name: (
+                    getattr(self, f.name).axes()
+                    if isinstance(getattr(self, f.name), Policy)
+                    else None
+                )
+                for f in dataclasses.fields(self)
+                if f.init and not f.metadata.get("static", False)
+            },
+        )
+
 
 @pytree_dataclass
 class FunctionPolicy(Policy):
@@ -63,3 +88,27 @@ def as_policy(policy: Policy | Callable[[Array, Any], Array]) -> Policy:
     if callable(policy):
         return FunctionPolicy(policy)
     raise TypeError(f"expected a Policy or a function f(t, state), got {type(policy).__name__}")
+
+
+def policy_batched_leaves(policy: Policy | None, axes: Any = None) -> tuple[bool, ...]:
+    """For each leaf of `policy` (in `jax.tree.leaves` order), whether it carries a leading
+    batch axis, from `axes` (a pytree prefix of the policy, 0 or None, as `jax.vmap`'s
+    ``in_axes``; default ``policy.axes()``)."""
+    if policy is None:
+        return ()
+    axes = policy.axes() if axes is None else axes
+
+    def spread(axis, sub):
+        if axis not in (0, None):
+            raise ValueError(f"policy_axes: each axis must be 0 or None, got {axis!r}")
+        return jax.tree.map(lambda _: axis == 0, sub)
+
+    try:
+        flags = jax.tree.map(spread, axes, policy, is_leaf=lambda x: x is None)
+    except ValueError as error:
+        if "policy_axes" in str(error):
+            raise
+        raise ValueError(
+            f"policy_axes: not a pytree prefix of the policy ({type(policy).__name__}): {error}"
+        ) from None
+    return tuple(jax.tree.leaves(flags))
