@@ -673,7 +673,8 @@ out["eager_sharded"] = len(eager.pos.sharding.device_set)
 with jax.set_mesh(mesh):
     ctx = jax.jit(lambda b, s, c: jq.batch_rollout(b, s, c, 2e-3, save="final"))(batch, s0, w)
 out["context_gap"] = gap(one, ctx)
-policy = jq.sample_and_hold(jq.make_se3(p), 250.0)
+# Each vehicle flies on its own sensor noise: the policy's keys are split with the vehicles.
+policy = jq.sensors.measured(jq.sample_and_hold(jq.make_se3(p), 250.0), 4, vehicles=n)
 closed = jq.batch_rollout(batch, s0, policy, 2e-3, steps=steps, save=20)
 closed_split = jq.batch_rollout(batch, s0, policy, 2e-3, steps=steps, save=20, mesh=mesh)
 out["closed_gap"] = gap(closed, closed_split)
@@ -706,9 +707,9 @@ print(json.dumps(out))
 def test_batch_rollout_over_several_devices_matches_one_device():
     """On 2 CPU devices, `mesh=`, a `jax.set_mesh` context and an eager state0 placed with a
     NamedSharding split the vehicles over both devices (outputs sharded), with the states of
-    one device to rounding, open and closed loop, in turbulence (each vehicle's field from its
-    own key), and gradients to rounding; a batch that does not split evenly is refused with a
-    message."""
+    one device to rounding, open loop, closed loop on sensor noise of each vehicle's own key,
+    in turbulence (each vehicle's field from its own key), and gradients to rounding; a batch
+    that does not split evenly is refused with a message."""
     out = child_json(_MESH_CHILD, env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
     assert out["devices"] == 2
     assert out["mesh_sharded"] == 2 and out["eager_sharded"] == 2
@@ -718,3 +719,49 @@ def test_batch_rollout_over_several_devices_matches_one_device():
     assert out["wind_moved"] > 1e-4  # each vehicle's turbulence, the same on both devices
     assert out["grad_scale"] > 0 and out["grad_rel"] < 1e-10
     assert "39 vehicles" in out["uneven"] and "2 devices" in out["uneven"]
+
+
+def test_per_vehicle_policy_leaves_fly_each_vehicle_on_its_own_gains():
+    """policy_axes marks leaves of the policy with one value per vehicle (here the altitude
+    gain of a PD hover): batch_rollout (blocks, padding) gives each vehicle's flight under its
+    own gains as vmap of rollout does, and the gradient with respect to the gains matches
+    central differences (altitude PD: a policy that compiles fast);
+    a leaf without the vehicles' leading axis is refused before tracing."""
+    p = jq.preset("crazyflie")
+    n, steps, dt = 5, 150, 2e-3
+    pd = jq.make_pd_hover(p)
+    gains = pd.kp_z * jnp.linspace(0.5, 1.5, n)  # (N,)
+    s0 = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), jq.hover_state(p))
+    s0 = s0.replace(pos=jnp.asarray(np.random.default_rng(0).normal(0.0, 0.1, (n, 3))))
+    axes = dataclasses.replace(jax.tree.map(lambda _: None, pd), kp_z=0)
+
+    def flown(kx, chunk):
+        out = jq.batch_rollout(
+            p, s0, pd.replace(kp_z=kx), dt, steps=steps, method="euler", save="final",
+            chunk=chunk, policy_axes=axes,
+        )  # fmt: skip
+        return out
+
+    def alone(kx):
+        fly = lambda s, k: jq.rollout(  # noqa: E731
+            p, s, pd.replace(kp_z=k), dt, steps=steps, method="euler", save="final"
+        )
+        return jax.vmap(fly)(s0, kx)
+
+    want = alone(gains)
+    got = flown(gains, 2)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12), got, want)
+    assert float(jnp.std(want.pos[:, 2] / s0.pos[:, 2])) > 1e-3  # the gains differ in effect
+
+    def loss(kx):
+        return jnp.sum(flown(kx, 2).pos ** 2)
+
+    # Along a direction that moves every vehicle's gain: central differences.
+    d, h = jnp.linspace(1.0, -1.0, n), 1e-4
+    along = jnp.sum(jax.grad(loss)(gains) * d)
+    fd = (loss(gains + h * d) - loss(gains - h * d)) / (2 * h)
+    np.testing.assert_allclose(along, fd, rtol=1e-6)
+    with pytest.raises(ValueError, match="not a leading axis of the 5 vehicles"):
+        jq.batch_rollout(p, s0, pd, dt, steps=steps, policy_axes=axes)
+    with pytest.raises(ValueError, match="policy_axes: each axis must be 0 or None"):
+        jq.batch_rollout(p, s0, pd, dt, steps=steps, policy_axes=1)

@@ -1,6 +1,8 @@
 """Sensor models: an IMU at rest reads gravity plus its modelled noise (Allan deviations of
 the white noise and of the bias walk), the specific force of a flight, motion capture."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -118,3 +120,86 @@ def test_generated_flights_fly_through_an_imu():
     np.testing.assert_allclose(np.std(noisy.accel - truth.accel), 0.02 * np.sqrt(200), rtol=0.05)
     np.testing.assert_allclose(np.std(noisy.omega - truth.omega), 1e-3 * np.sqrt(200), rtol=0.05)
     np.testing.assert_array_equal(noisy.pos, truth.pos)
+
+
+def test_a_measured_reading_has_the_modelled_noise():
+    """`Measured.read` of a vehicle at rest, many steps: the gyroscope's white noise is its
+    density over sqrt(dt), the bias walks with variance walk^2 t, positions, velocities and
+    attitudes carry the given standard deviations, and a reading depends on the key alone."""
+    p = jq.preset("crazyflie")
+    s0 = jq.hover_state(p)
+    imu = sensors.IMU(gyro_noise=2e-3, gyro_bias_walk=1e-3)
+    mocap = sensors.Mocap(position=3e-3, attitude=4e-3)
+    policy = sensors.measured(jq.make_se3(p), 3, imu, mocap, velocity=0.02)
+    dt, steps = 1e-3, 4000
+
+    @jax.jit
+    def readings(key):
+        wrapped = dataclasses.replace(policy, key=key)
+        memory = wrapped.init(s0, 0.0)
+
+        def one(m, _):
+            m = wrapped.read(m, s0, dt)
+            return m, (m.estimate, m.gyro_bias)
+
+        return jax.lax.scan(one, memory, None, length=steps)[1]
+
+    estimates, bias = jax.vmap(readings)(sensors.vehicle_keys(7, 64))
+    white = np.asarray(estimates.omega - bias)  # (vehicles, steps, 3)
+    np.testing.assert_allclose(white.std(), 2e-3 / np.sqrt(dt), rtol=0.02)
+    # The bias after t seconds: variance walk^2 t, over the 64 vehicles and 3 axes.
+    np.testing.assert_allclose(np.asarray(bias[:, -1]).std(), 1e-3 * np.sqrt(steps * dt), rtol=0.15)
+    np.testing.assert_allclose(np.asarray(estimates.pos - s0.pos).std(), 3e-3, rtol=0.02)
+    np.testing.assert_allclose(np.asarray(estimates.vel).std(), 0.02, rtol=0.02)
+    # The attitude turned by a small rotation: twice the vector part of q0^-1 q.
+    turn = 2 * np.asarray(estimates.quat)[..., :3] * np.sign(np.asarray(estimates.quat)[..., 3:])
+    np.testing.assert_allclose(turn.std(), 4e-3, rtol=0.02)
+    np.testing.assert_array_equal(estimates.rotor_speed[3, 5], s0.rotor_speed)
+    again = jax.vmap(readings)(sensors.vehicle_keys(7, 64)[5:6])
+    jax.tree.map(lambda a, b: np.testing.assert_array_equal(a[5], b[0]), (estimates, bias), again)
+
+
+def test_without_noise_a_measured_policy_flies_as_the_policy_held_each_step():
+    p = jq.preset("crazyflie")
+    ref = jq.trajectory.circle(0.5, 0.0, 2.0, (-0.5, 0.0))
+    policy = jq.make_se3(p, ref)
+    quiet = sensors.measured(
+        policy,
+        0,
+        sensors.IMU(gyro_noise=0.0, gyro_bias_walk=0.0),
+        sensors.Mocap(position=0.0, attitude=0.0),
+        velocity=0.0,
+    )
+    dt, steps = 2e-3, 300
+    s0 = jq.hover_state(p).replace(pos=jnp.array([0.1, -0.1, 0.05]))
+    got = jq.rollout(p, s0, quiet, dt, steps=steps)
+    want = jq.rollout(p, s0, jq.control.sample_and_hold(policy, 1 / dt), dt, steps=steps)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12), got, want)
+
+
+def test_each_vehicle_flies_on_its_own_noise_whatever_the_batch():
+    """One key per vehicle: batch_rollout (blocks, padding) gives each vehicle the flight of
+    `rollout` with its key; vehicles that start alike fly apart; and a hovering vehicle's
+    position error grows with the position noise it flies on."""
+    p = jq.preset("crazyflie")
+    se3 = jq.make_se3(p)
+    n, dt, steps = 5, 2e-3, 400
+    s0 = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), jq.hover_state(p))
+
+    def flights(position):
+        policy = sensors.measured(se3, 11, mocap=sensors.Mocap(position, 2e-3), vehicles=n)
+        one = jax.vmap(
+            lambda s, key: jq.rollout(p, s, dataclasses.replace(policy, key=key), dt, steps=steps)
+        )(s0, policy.key)
+        return policy, one
+
+    policy, want = flights(5e-3)
+    for chunk in (None, 2):
+        got = jq.batch_rollout(p, s0, policy, dt, steps=steps, chunk=chunk)
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9), got, want)
+    final = np.asarray(want.pos[:, -1])
+    assert np.min(np.linalg.norm(final[1:] - final[0], axis=-1)) > 1e-5
+    error = np.sqrt(np.mean(np.asarray(want.pos[:, steps // 2 :]) ** 2))
+    _, calm = flights(5e-4)
+    calm_error = np.sqrt(np.mean(np.asarray(calm.pos[:, steps // 2 :]) ** 2))
+    assert 0 < calm_error < error < 0.05

@@ -32,6 +32,7 @@ from jaxquad.sweep.run import DEFAULT_CHUNK, run_sweep
 from jaxquad.sweep.sampling import sample_vehicles
 from jaxquad.sweep.study import (
     METRICS,
+    SENSOR_KEYS,
     SWEPT,
     TRAJECTORIES,
     Study,
@@ -46,6 +47,7 @@ from jaxquad.sweep.summary import spearman, summarize, summary_table
 __all__ = [
     "Study",
     "SWEPT",
+    "SENSOR_KEYS",
     "METRICS",
     "default_study",
     "load_study",

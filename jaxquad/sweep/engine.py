@@ -54,7 +54,7 @@ class _Engine:
             a, b = lo + d * self.block, lo + (d + 1) * self.block
             block = {}
             for key in input_leaves(self.study):
-                kind = np.uint32 if key == "wind_key" else dtype
+                kind = np.uint32 if key.endswith("_key") else dtype
                 x = np.asarray(sample[key][a : min(b, hi)], kind)
                 if len(x) < self.block:  # pad with copies of the chunk's last vehicle
                     last = np.asarray(sample[key][hi - 1 : hi], kind)

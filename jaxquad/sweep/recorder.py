@@ -4,6 +4,7 @@ rotor-speed bound) in its memory as the rollout runs."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from typing import Any
@@ -12,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad import sensors
 from jaxquad._pytree import pytree_dataclass
 from jaxquad.control import make_controller, sample_and_hold
 from jaxquad.integrate import batch_rollout, is_finite
@@ -111,7 +113,8 @@ def input_leaves(study: Study) -> tuple[str, ...]:
         wind = ("wind_mean",) + (
             ("wind_key", "wind_airspeed") if study.turbulence != "none" else ()
         )
-    return _VEHICLE_LEAVES + _STATE_LEAVES + wind
+    sensors = ("sensor_key",) if study.sensors else ()
+    return _VEHICLE_LEAVES + _STATE_LEAVES + wind + sensors
 
 
 def study_wind(study: Study, inputs: dict[str, Array], dtype: Any) -> Any:
@@ -135,6 +138,18 @@ def study_wind(study: Study, inputs: dict[str, Array], dtype: Any) -> Any:
     return air.combine(parts)
 
 
+def study_sensors(study: Study, dtype: Any) -> tuple[Any, Any, Array]:
+    """(imu, mocap, velocity) of the study's [sensors] table."""
+    values = {k: jnp.asarray(v, dtype) for k, v in study.sensors.items()}
+    imu = sensors.IMU(
+        gyro_noise=values["gyro_noise"],
+        gyro_bias_walk=values["gyro_bias_walk"],
+        cutoff=values["cutoff"],
+        gyro_bias=jnp.zeros(3, dtype),
+    )
+    return imu, sensors.Mocap(values["position"], values["attitude"]), values["velocity"]
+
+
 def reference_trajectory(study: Study, dtype: Any = None) -> Any:
     """The trajectory the study's vehicles fly (see `Study.trajectory`), starting at the
     origin."""
@@ -154,6 +169,8 @@ def _controller(study: Study, nominal: Params) -> Recorder:
     if study.controller_rate:
         policy = sample_and_hold(policy, study.controller_rate, nominal.mass.dtype)
     dtype = nominal.mass.dtype
+    if study.sensors:  # each block's keys replace this one (`_flight`)
+        policy = sensors.measured(policy, jnp.zeros(2, jnp.uint32), *study_sensors(study, dtype))
     w_hover = float(np.max(np.asarray(hover_state(nominal).rotor_speed)))
     tol = 1e-4 * w_hover
     lo = float(nominal.rotor_speed_min) if nominal.terms.saturation else 0.0
@@ -181,6 +198,10 @@ def _flight(study: Study) -> Callable[[dict[str, Array]], dict[str, Array]]:
 
     def flight(inputs: dict[str, Array]) -> dict[str, Array]:
         params = nominal.replace(**{k: inputs[k] for k in _VEHICLE_LEAVES})
+        flown = recorder
+        if study.sensors:  # one key per vehicle: the per-vehicle leaf of the policy
+            measured = dataclasses.replace(recorder.policy, key=inputs["sensor_key"])
+            flown = dataclasses.replace(recorder, policy=measured)
         state0 = hover_state(params)
         state0 = state0.replace(
             rotor_speed=saturate(params, state0.rotor_speed),  # a vehicle too weak to hover
@@ -189,7 +210,7 @@ def _flight(study: Study) -> Callable[[dict[str, Array]], dict[str, Array]]:
         states, memory = batch_rollout(
             params,
             state0,
-            recorder,
+            flown,
             study.dt,
             method=study.integrator,
             save=every if every else "final",

@@ -102,7 +102,17 @@ def sample_vehicles(study: Study, start: int = 0, stop: int | None = None) -> di
     out["speed0"] = np.linalg.norm(out["vel"], axis=-1)
     if study.has_wind:
         out.update(_wind_draws(study, start, stop))
+    if study.sensors:
+        out["sensor_key"] = sensor_keys(study.seed, start, stop)
     return out
+
+
+def sensor_keys(seed: int, start: int, stop: int) -> np.ndarray:
+    """(stop - start, 2) the keys of the noise vehicles start ... stop - 1 fly on:
+    ``fold_in(split(PRNGKey(seed))[1], index)``, a stream apart from the wind's."""
+    base = jax.random.split(jax.random.PRNGKey(seed))[1]
+    index = jax.numpy.arange(start, stop)
+    return np.asarray(jax.vmap(lambda i: jax.random.fold_in(base, i))(index), np.uint32)
 
 
 def _wind_draws(study: Study, start: int, stop: int) -> dict[str, np.ndarray]:

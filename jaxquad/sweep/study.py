@@ -56,7 +56,8 @@ class Study:
     and precision at the top; the tables [vehicle]; [controller] name = controller, rate =
     controller_rate; [spread] distribution and the spreads; [initial] tilt, yaw, rate,
     velocity; [criteria] settle_position, settle_tilt, hold, diverge; [output] trace_rate;
-    [wind] mean, speed_spread, direction, turbulence, gust).
+    [wind] mean, speed_spread, direction, turbulence, gust; [sensors] the noise the
+    controller flies on).
 
     Attributes:
       n: number of vehicles.  seed: random seed (non-negative integer).
@@ -87,6 +88,9 @@ class Study:
       turbulence: "none", or a Dryden level ("light", "moderate", "severe") about each
         vehicle's mean wind, an independent field per vehicle.
       gust: () for none, or (t0, duration, vx, vy, vz): a 1-cosine gust for every vehicle.
+      sensors: {} (the controller reads the true state), or the noise it flies on
+        (`jaxquad.sensors.Measured`, one key per vehicle): the keys of `SENSOR_KEYS`, those
+        not given at the defaults of `jaxquad.sensors.IMU` and `Mocap` ([sensors]).
       trajectory: what the vehicles fly: "hover" at the origin, or one lap of a "circle" or
         "lemniscate" of `radius` m (half-width) in the horizontal plane z = 0, rest to rest
         over the whole flight, starting at the origin. Distances (settle, diverge, final
@@ -129,6 +133,7 @@ class Study:
     wind_direction: str = "fixed"
     turbulence: str = "none"
     gust: tuple[float, ...] = ()
+    sensors: Mapping[str, float] = dataclasses.field(default_factory=dict)
     source: str | None = dataclasses.field(default=None, compare=False)
 
     @property
@@ -174,6 +179,16 @@ _SECTIONS = {
     "reference": ("trajectory", "radius"),
     "output": ("trace_rate",),
     "wind": ("mean", "speed_spread", "direction", "turbulence", "gust"),
+}
+# [sensors] keys and their defaults (the gyroscope of `jaxquad.sensors.IMU`, the position and
+# attitude of `Mocap`, the velocity noise of `Measured`).
+SENSOR_KEYS: dict[str, float] = {
+    "gyro_noise": 1.7e-4,
+    "gyro_bias_walk": 2.0e-5,
+    "cutoff": 0.0,
+    "position": 1.0e-3,
+    "attitude": 2.0e-3,
+    "velocity": 1.0e-2,
 }
 # [wind] keys -> Study fields.
 _WIND_FIELDS = {
@@ -239,6 +254,7 @@ def study_to_dict(study: Study) -> dict[str, Any]:
     out["spread"] = dict(study.spread)
     out["wind_mean"] = list(study.wind_mean)
     out["gust"] = list(study.gust)
+    out["sensors"] = dict(study.sensors)
     return out
 
 
@@ -332,6 +348,22 @@ def study_from_dict(values: Mapping[str, Any], source: str | None = None) -> Stu
     gust = _vector(get["gust"], "wind.gust", source, (0, 5))
     if gust and not gust[1] > 0:
         raise UserError(f"{_at(source, 'wind.gust')}: the duration (second) must be positive")
+    sensors_in = get["sensors"]
+    if not isinstance(sensors_in, Mapping):
+        raise UserError(f"{_at(source, 'sensors')}: expected a table")
+    for key in sensors_in:
+        if key not in SENSOR_KEYS:
+            raise UserError(
+                f"{_at(source, 'sensors.' + key)}: unknown key (known: {', '.join(SENSOR_KEYS)})"
+            )
+    sensors = (
+        {
+            k: _number(sensors_in.get(k, default), f"sensors.{k}", source)
+            for k, default in SENSOR_KEYS.items()
+        }
+        if sensors_in
+        else {}
+    )
     vehicle = get["vehicle"]
     if not isinstance(vehicle, Mapping):
         raise UserError(f"{_at(source, 'vehicle')}: expected a table")
@@ -363,6 +395,7 @@ def study_from_dict(values: Mapping[str, Any], source: str | None = None) -> Stu
         wind_direction=wind_direction,
         turbulence=turbulence,
         gust=gust,
+        sensors=sensors,
         source=source,
     )
     _nominal_values(study)  # validate the vehicle now, naming the study file
@@ -379,6 +412,11 @@ def _flatten_toml(values: Mapping[str, Any], source: str) -> dict[str, Any]:
             if not isinstance(value, Mapping):
                 raise UserError(f"{_at(source, 'vehicle')}: expected a table")
             flat["vehicle"] = dict(value)
+        elif key == "sensors":
+            if not isinstance(value, Mapping):
+                raise UserError(f"{_at(source, key)}: expected a table")
+            # A [sensors] table, even an empty one, flies the controller on measurements.
+            flat["sensors"] = SENSOR_KEYS | dict(value)
         elif key in _SECTIONS:
             if not isinstance(value, Mapping):
                 raise UserError(f"{_at(source, key)}: expected a table")
@@ -397,7 +435,7 @@ def _flatten_toml(values: Mapping[str, Any], source: str) -> dict[str, Any]:
                 else:
                     flat[sub] = item
         else:
-            known = ", ".join(_TOP + ("vehicle",) + tuple(_SECTIONS))
+            known = ", ".join(_TOP + ("vehicle",) + tuple(_SECTIONS) + ("sensors",))
             raise UserError(f"{_at(source, key)}: unknown key (known: {known})")
     return flat
 
@@ -442,6 +480,8 @@ def study_to_toml(study: Study) -> str:
             f"{k} = {toml_value(list(v) if isinstance(v, tuple) else v)}"
             for k, v in ((k, getattr(study, f)) for k, f in _WIND_FIELDS.items())
         ]
+    if study.sensors:  # a study on the true state has no [sensors]
+        lines += ["", "[sensors]"] + [f"{k} = {toml_value(v)}" for k, v in study.sensors.items()]
     return "\n".join(lines) + "\n"
 
 
