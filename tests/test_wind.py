@@ -178,28 +178,21 @@ def test_the_same_key_gives_the_same_field_whatever_the_batch():
 
 
 def test_gradient_with_respect_to_the_mean_wind_matches_central_differences():
+    """Through batch_rollout in Dryden turbulence (the single rollout runs the same scan)."""
     p = jq.preset("crazyflie")
     model = W.dryden([2.0, 1.0, 0.0], turbulence="light", key=1)
     s0 = jax.tree.map(lambda x: jnp.stack([x] * 3), jq.hover_state(p))
     commands = jnp.tile(jq.hover_state(p).rotor_speed, (3, 80, 1))
 
-    def loss(mean, batched):
-        air = model.replace(mean=mean)
-        if batched:
-            final = jq.batch_rollout(p, s0, commands, 2e-3, save="final", wind=air)
-        else:
-            final = jq.rollout(p, jq.hover_state(p), commands[0], 2e-3, save="final", wind=air)
+    def loss(mean):
+        final = jq.batch_rollout(p, s0, commands, 2e-3, save="final", wind=model.replace(mean=mean))
         return jnp.sum(final.pos**2) + jnp.sum(final.vel**2)
 
     direction = jnp.array([0.6, -0.3, 0.74])
     h = 1e-5
-    for batched in (False, True):
-        grad = jax.grad(loss)(model.mean, batched)
-        up, down = (
-            loss(model.mean + h * direction, batched),
-            loss(model.mean - h * direction, batched),
-        )
-        np.testing.assert_allclose(grad @ direction, (up - down) / (2 * h), rtol=1e-6)
+    grad = jax.grad(loss)(model.mean)
+    up, down = loss(model.mean + h * direction), loss(model.mean - h * direction)
+    np.testing.assert_allclose(grad @ direction, (up - down) / (2 * h), rtol=1e-6)
 
 
 def test_a_wind_function_of_time_and_position_is_evaluated_at_every_stage():
