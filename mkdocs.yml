@@ -80,6 +80,7 @@ nav:
       - Trajectories and control: trajectories-and-control.md
       - Wind and the ground: wind.md
       - System identification: identification.md
+      - PX4 flight logs: px4-logs.md
       - Monte-Carlo studies: sweeps.md
       - Car, sizing, motors: models.md
       - Performance: performance.md

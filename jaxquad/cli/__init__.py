@@ -63,6 +63,10 @@ def _build_parser() -> argparse.ArgumentParser:
     from jaxquad.cli.sweep import add_sweep_parser
 
     add_sweep_parser(sub)
+
+    from jaxquad.cli.convert import add_convert_parser
+
+    add_convert_parser(sub)
     return parser
 
 
