@@ -49,3 +49,13 @@ def test_plot_option_without_matplotlib_is_refused_first(tmp_path, no_matplotlib
     assert rc == 2, err
     assert len(err.strip().splitlines()) == 1 and "jaxquad[plot]" in err, err
     assert not out.exists()
+
+
+def test_convert_without_pyulog_is_refused_first(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "pyulog", None)
+    log = tmp_path / "flight.ulg"
+    log.write_bytes(b"ULog\x01\x12\x35\x01" + bytes(8))
+    rc, stdout, err = run(["convert", log, "--out", tmp_path / "f.csv"])
+    assert rc == 2 and stdout == "" and len(err.strip().splitlines()) == 1
+    assert "jaxquad[ulog]" in err
+    assert not (tmp_path / "f.csv").exists()
