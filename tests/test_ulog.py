@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from helpers import run
 from scipy.spatial.transform import Rotation
-from ulog_writer import write_ulog
+from ulog_writer import F, T, flight_topics, write_ulog
 
 import jaxquad as jq
 
@@ -21,8 +21,9 @@ pyulog = pytest.importorskip("pyulog")
 from jaxquad.sysid import ulog  # noqa: E402
 
 SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "data" / "px4_sample_log_small.ulg"
-T = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # NED <-> ENU
-F = np.diag([1.0, -1.0, -1.0])  # FRD <-> FLU
+# PX4's rates: attitude at 250 Hz, rates and accelerometer at 500 Hz, position at 100 Hz,
+# motors at 250 Hz (0.5 ms after the attitude), for a flight saved every 2 ms.
+EVERY = {"att": 2, "rate": 1, "pos": 5, "mot": 2}
 
 
 def _sample():
@@ -81,63 +82,6 @@ def _flight(dt=2e-3, steps=750):
     return p, jax.tree.map(np.asarray, states), np.asarray(force)
 
 
-def _px4_topics(states, force, dt, esc_order, rotor="rpm"):
-    """The flight as PX4 logs it: NED/FRD, attitude at 250 Hz, rates at 500 Hz, position at
-    100 Hz, motors at 250 Hz; ESC i drives motor esc_order[i]."""
-    n = len(states.pos)
-    us = (np.arange(n) * dt * 1e6).astype(np.int64) + 2_000_000
-    every = {"att": 2, "rate": 1, "pos": 5, "mot": 2}
-    r_ned = T @ Rotation.from_quat(states.quat).as_matrix() @ F
-    q_ned = Rotation.from_matrix(r_ned).as_quat()[:, [3, 0, 1, 2]]
-    topics = {
-        "vehicle_attitude": (
-            [("float", "q", 4)],
-            {"timestamp": us[:: every["att"]], "q": q_ned[:: every["att"]]},
-        ),
-        "vehicle_angular_velocity": (
-            [("float", "xyz", 3)],
-            {"timestamp": us, "xyz": states.omega @ F},
-        ),
-        "vehicle_local_position": (
-            [("float", n, 1) for n in ("x", "y", "z", "vx", "vy", "vz")],
-            dict(
-                timestamp=us[:: every["pos"]],
-                **dict(zip(("x", "y", "z"), (states.pos @ T.T).T[:, :: every["pos"]], strict=True)),
-                **dict(
-                    zip(("vx", "vy", "vz"), (states.vel @ T.T).T[:, :: every["pos"]], strict=True)
-                ),
-            ),
-        ),
-        "sensor_combined": (
-            [("float", "accelerometer_m_s2", 3)],
-            {"timestamp": us, "accelerometer_m_s2": force @ F},
-        ),
-        "actuator_armed": ([("uint8_t", "armed", 1)], {"timestamp": us[[10, -1]], "armed": [1, 0]}),
-    }
-    w = states.rotor_speed[:: every["mot"]]
-    stamps = us[:: every["mot"]] + 500
-    if rotor == "rpm":
-        reports = [
-            [
-                {"esc_rpm": int(round(w[k, m] * 60 / (2 * math.pi))), "actuator_function": 101 + m}
-                for m in esc_order
-            ]
-            for k in range(len(w))
-        ]
-        report = [("int32_t", "esc_rpm", 1), ("uint8_t", "actuator_function", 1)]
-        topics["struct:esc_report"] = (report, None)
-        topics["esc_status"] = (
-            [("uint8_t", "esc_count", 1), ("struct:esc_report", "esc", 4)],
-            {"timestamp": stamps, "esc_count": np.full(len(w), 4), "esc": reports},
-        )
-    else:
-        topics["actuator_motors"] = (
-            [("float", "control", 4)],
-            {"timestamp": stamps, "control": (w / 3000.0)},
-        )
-    return topics
-
-
 @pytest.mark.parametrize("rotor", ["rpm", "commands"])
 def test_a_jaxquad_flight_logged_as_px4_reads_back_to_the_flight(tmp_path, rotor):
     """Written in NED/FRD at PX4's rates, with the ESCs wired out of motor order (their
@@ -146,7 +90,8 @@ def test_a_jaxquad_flight_logged_as_px4_reads_back_to_the_flight(tmp_path, rotor
     dt = 2e-3
     p, states, force = _flight(dt)
     path = tmp_path / "flight.ulg"
-    write_ulog(path, _px4_topics(states, force, dt, esc_order=[2, 0, 3, 1], rotor=rotor))
+    topics = flight_topics(states, force, dt, esc_order=[2, 0, 3, 1], rotor=rotor, every=EVERY)
+    write_ulog(path, topics)
     flight = ulog.read_ulog(path)
     t = flight.column("t")
     k = np.rint((t - 1.0) / dt).astype(int)  # the flight's steps at the samples
@@ -206,7 +151,7 @@ def test_bad_logs_and_options_are_one_line(tmp_path):
     cut.write_bytes(path.read_bytes()[:300_000])
     p, states, force = _flight(steps=100)
     no_attitude = tmp_path / "no_attitude.ulg"
-    topics = _px4_topics(states, force, 2e-3, [0, 1, 2, 3])
+    topics = flight_topics(states, force, 2e-3, [0, 1, 2, 3], every=EVERY)
     write_ulog(no_attitude, {k: v for k, v in topics.items() if k != "vehicle_attitude"})
     no_motors = tmp_path / "no_motors.ulg"
     write_ulog(no_motors, {k: v for k, v in topics.items() if "esc" not in k})

@@ -56,12 +56,15 @@ def add_identify_parser(sub: Any) -> None:
         help="fit k_thrust, k_torque, the inertia (...) to flight logs",
         description="Fit vehicle parameters to one or more flight logs (CSV or NPZ with the "
         "trajectory column names: t, w1..wR and x, y, z, qx, qy, qz, qw [vx, vy, vz, p, q, r] "
-        "or the IMU columns ax, ay, az, p, q, r; rotor speeds held from each row to the next) "
+        "or the IMU columns ax, ay, az, p, q, r; rotor speeds held from each row to the next), "
+        "or PX4 logs (.ulg, with ESC rotor speeds; see jaxquad convert) "
         "by equation error, then multiple-shooting output error through jaxquad's model, and "
         "report standard errors, correlations and which combinations the data identify. "
         "Computes in float64.",
     )
-    p.add_argument("logs", metavar="LOG", nargs="+", type=Path, help="flight log, .csv or .npz")
+    p.add_argument(
+        "logs", metavar="LOG", nargs="+", type=Path, help="flight log, .csv, .npz or .ulg"
+    )
     group = p.add_mutually_exclusive_group()
     group.add_argument("--preset", metavar="NAME", help="prior vehicle: a preset (default seed004)")
     group.add_argument(

@@ -208,6 +208,23 @@ def _read_npz(path: Path, name: str) -> tuple[list[str], np.ndarray, list[str]]:
     return header, data, [f"row {i + 1}" for i in range(data.shape[0])]
 
 
+def _read_ulog(path: Path, name: str, rotor_units: str) -> tuple[list[str], np.ndarray, list[str]]:
+    """The columns of a PX4 log converted by `jaxquad.sysid.ulog.read_ulog` (the armed part,
+    rotor i = PX4 Motor i); 'where' labels samples by their time."""
+    from jaxquad.sysid.ulog import read_ulog
+
+    if rotor_units != "rad/s":
+        raise UserError(f"{name}: --rotor-units: a ULog's ESC speeds are read in rpm already")
+    flight = read_ulog(path)
+    if flight.rotors != "w":
+        raise UserError(
+            f"{name}: no rotor speeds (ESC telemetry, esc_status): the log has normalised motor "
+            "commands only, and identification needs rotor speeds w1..wR"
+        )
+    where = [f"t = {t:.6f} s" for t in flight.column("t")]
+    return list(flight.columns), flight.table, where
+
+
 def _group(
     header: list[str], names: Sequence[str], name: str, where_header: str
 ) -> list[str] | None:
@@ -234,7 +251,9 @@ def read_log(
     """Read and validate a flight log (CSV or NPZ with the column names of docs/identification.md).
 
     Args:
-      path: the file; `.npz` is read as one 1-D array per column, anything else as CSV.
+      path: the file; `.npz` is read as one 1-D array per column, `.ulg` as a PX4 log
+        (`jaxquad.sysid.ulog.read_ulog`: its armed part in jaxquad's frames, with rotor
+        speeds from ESC telemetry), anything else as CSV.
       num_rotors: the vehicle's rotor count: the log must have exactly w1..wR. None: count
         the w columns.
       rotor_units: "rad/s" or "rpm" (converted to rad/s).
@@ -252,7 +271,10 @@ def read_log(
         )
     path = Path(path)
     name = f"{option} {path}" if option else str(path)
-    if path.suffix.lower() == ".npz":
+    if path.suffix.lower() == ".ulg":
+        header, data, where = _read_ulog(path, name, rotor_units)
+        where_header = ""
+    elif path.suffix.lower() == ".npz":
         header, data, where = _read_npz(path, name)
         where_header = ""
     else:

@@ -52,6 +52,35 @@ def test_identify_command(tmp_path, flight):
     assert png.stat().st_size > 10_000
 
 
+def test_identify_reads_a_px4_log_with_esc_rotor_speeds(tmp_path, flight):
+    """The noisy flight logged as PX4 would (NED/FRD, ESCs wired out of motor order, rotor
+    speeds in whole rpm) and identified from the .ulg directly: the tolerances of the noisy
+    CSV (k_thrust 1 %, Ixx and Iyy 3 %, k_torque/Izz 3 %)."""
+    pytest.importorskip("pyulog")
+    from ulog_writer import flight_topics, write_ulog
+
+    noisy = add_noise(flight, NoiseModel(), 21)
+    topics = flight_topics(noisy, noisy.accel, 1.0 / 200.0, esc_order=[1, 3, 0, 2], armed=None)
+    log = tmp_path / "flight.ulg"
+    write_ulog(log, topics)
+    out = tmp_path / "fit.json"
+    rc, _, err = _run(["identify", log, "--preset", "seed004", "--out", out])
+    assert rc == 0, err
+    fit = json.loads(out.read_text())
+    assert abs(fit["k_thrust"] / TRUTH["k_thrust"] - 1) < 0.01
+    for axis, name in enumerate(("Ixx", "Iyy")):
+        assert abs(fit["inertia"][axis][axis] / TRUTH[name] - 1) < 0.03, name
+    ratio = fit["k_torque"] / fit["inertia"][2][2]
+    assert abs(ratio / (TRUTH["k_torque"] / TRUTH["Izz"]) - 1) < 0.03
+    # A log of normalised commands alone is refused in one line.
+    commands = tmp_path / "commands.ulg"
+    write_ulog(
+        commands, flight_topics(noisy, noisy.accel, 1.0 / 200.0, [0, 1, 2, 3], "u", armed=None)
+    )
+    rc, _, err = _run(["identify", commands, "--preset", "seed004", "--out", out])
+    assert rc == 2 and "no rotor speeds" in err and err.count("\n") == 1, err
+
+
 # --------------------------------------------------------------------------- refusals
 
 
