@@ -172,3 +172,25 @@ def test_bad_logs_and_options_are_one_line(tmp_path):
         rc, _, err = run(["convert", *argv])
         assert rc == 2 and needle in err and err.count("\n") == 1, (argv, err)
     assert not (tmp_path / "x.csv").exists()
+
+
+def test_a_flight_written_as_a_ulog_reads_back(tmp_path):
+    """`write_ulog` (a jaxquad flight as PX4 logs it) and `read_ulog` are inverses: the same
+    samples, positions, attitudes, rates and specific forces to float32 rounding, rotor
+    speeds to the whole rpm an ESC reports, whatever the ESCs' order."""
+    log = jq.generate_flight(jq.preset("crazyflie"), duration=2.0, rate=100.0, imu=True)
+    path = tmp_path / "out.ulg"
+    ulog.write_ulog(path, log, esc_order=[3, 1, 0, 2])
+    flight = ulog.read_ulog(path)
+    cols = lambda *names: np.column_stack([flight.column(c) for c in names])  # noqa: E731
+    np.testing.assert_allclose(flight.column("t"), log.t, atol=1e-6)
+    np.testing.assert_allclose(cols("x", "y", "z"), log.pos, atol=1e-6)
+    np.testing.assert_allclose(cols("vx", "vy", "vz"), log.vel, atol=1e-6)
+    quat = cols("qx", "qy", "qz", "qw")
+    sign = np.sign(np.sum(quat * log.quat, axis=1, keepdims=True))
+    np.testing.assert_allclose(quat, sign * log.quat, atol=1e-6)
+    np.testing.assert_allclose(cols("p", "q", "r"), log.omega, atol=1e-5)
+    np.testing.assert_allclose(cols("ax", "ay", "az"), log.accel, atol=1e-5)
+    np.testing.assert_allclose(cols("w1", "w2", "w3", "w4"), log.rotor_speed, atol=0.06)
+    with pytest.raises(ValueError, match="esc_order must be a permutation"):
+        ulog.write_ulog(path, log, esc_order=[0, 0, 1, 2])

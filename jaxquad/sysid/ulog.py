@@ -34,7 +34,15 @@ import numpy as np
 from jaxquad import _np_quat
 from jaxquad.errors import UserError
 
-__all__ = ["ULogFlight", "read_ulog", "ulog_info", "write_flight", "require_pyulog"]
+__all__ = [
+    "ULogFlight",
+    "read_ulog",
+    "ulog_info",
+    "write_flight",
+    "write_ulog",
+    "write_topics",
+    "require_pyulog",
+]
 
 # NED -> ENU (T) and FLU -> FRD (F) as quaternions (x, y, z, w): half turns about (1, 1, 0)
 # and about x.
@@ -438,3 +446,145 @@ def write_flight(path: str | Path, flight: ULogFlight) -> None:
         _atomic_write(path, write)
     except OSError as exc:
         raise UserError(f"--out {path}: cannot write ({exc.strerror or exc})") from None
+
+
+# Writing: jaxquad flights as PX4 logs (for PX4's tools: Flight Review, PlotJuggler, pyulog).
+
+_TYPES = {
+    "uint64_t": "Q",
+    "int64_t": "q",
+    "uint32_t": "I",
+    "int32_t": "i",
+    "uint16_t": "H",
+    "uint8_t": "B",
+    "float": "f",
+    "double": "d",
+    "bool": "?",
+}
+
+
+def _message(kind: bytes, payload: bytes) -> bytes:
+    return struct.pack("<HB", len(payload), kind[0]) + payload
+
+
+def write_topics(path: Path, topics: dict, *, start_us: int = 1_000_000, params=None) -> None:
+    """Write `topics` as a ULog file (the format's header, flag bits, one info message, the
+    parameters, the formats, the subscriptions and the data in time order).
+
+    topics: name -> (fields, rows): fields a list of (type, name, count) after the timestamp
+    (nested types as ("struct:NAME", name, count) with NAME defined in topics under
+    "struct:NAME" as (fields, None)); rows a dict of arrays: "timestamp" (us) and each field
+    ((K,) or (K, count)).
+    """
+    out = bytearray(b"ULog\x01\x12\x35\x01" + struct.pack("<Q", start_us))
+    out += _message(b"B", bytes(40))  # flag bits: no compat, incompat or appended data
+    out += _message(b"I", _info("char[7] sys_name", b"jaxquad"))
+    for key, value in (params or {}).items():
+        kind = "float" if isinstance(value, float) else "int32_t"
+        out += _message(b"P", _info(f"{kind} {key}", struct.pack("<" + _TYPES[kind], value)))
+    layouts = {}
+    for name, (fields, _) in topics.items():
+        fmt = ["uint64_t timestamp"] if not name.startswith("struct:") else []
+        for kind, field, count in fields:
+            kind = kind.removeprefix("struct:")
+            fmt.append(f"{kind}[{count}] {field}" if count > 1 else f"{kind} {field}")
+        out += _message(b"F", f"{name.removeprefix('struct:')}:{';'.join(fmt)};".encode())
+        layouts[name] = fields
+    msg_id = 0
+    rows_out = []
+    for name, (fields, rows) in topics.items():
+        if name.startswith("struct:"):
+            continue
+        out += _message(b"A", struct.pack("<BH", 0, msg_id) + name.encode())
+        for k in range(len(rows["timestamp"])):
+            payload = struct.pack("<Q", int(rows["timestamp"][k]))
+            payload += _pack(fields, {f: np.asarray(v)[k] for f, v in rows.items()}, layouts)
+            rows_out.append((int(rows["timestamp"][k]), msg_id, payload))
+        msg_id += 1
+    for _, mid, payload in sorted(rows_out, key=lambda r: r[0]):
+        out += _message(b"D", struct.pack("<H", mid) + payload)
+    path.write_bytes(bytes(out))
+
+
+def _info(key: str, value: bytes) -> bytes:
+    return struct.pack("<B", len(key)) + key.encode() + value
+
+
+def _pack(fields, values, layouts) -> bytes:
+    out = b""
+    for kind, field, count in fields:
+        value = np.broadcast_to(np.asarray(values[field]), (count,) if count > 1 else ())
+        items = value.reshape(-1)
+        if kind.startswith("struct:"):
+            inner = layouts[kind]
+            for item in items:  # one dict of the nested fields per element
+                out += _pack(inner, item, layouts)
+        else:
+            out += struct.pack("<" + _TYPES[kind] * len(items), *items.tolist())
+    return out
+
+
+def write_ulog(
+    path: str | Path,
+    log: Any,
+    *,
+    esc_order: Sequence[int] | None = None,
+    start_us: int = 0,
+) -> None:
+    """Write a flight (a `jaxquad.FlightLog`, or saved states with `t`) as a PX4 ULog, in
+    PX4's frames and topics, at the log's samples: `vehicle_attitude`,
+    `vehicle_angular_velocity`, `vehicle_local_position`, `sensor_combined` (where the log
+    has an accelerometer), `esc_status` (rotor speeds in whole rpm, as ESCs report them; ESC
+    i drives rotor ``esc_order[i]``, 0-based, told by its `actuator_function`) and
+    `actuator_armed` (armed from the first sample to the last). `read_ulog` reads it back.
+    """
+    log_t = np.asarray(log.t, np.float64)
+    n = len(log_t)
+    us = np.rint(log_t * 1e6).astype(np.int64) + int(start_us)
+    rotors = np.asarray(log.rotor_speed, np.float64)
+    count = rotors.shape[1]
+    esc_order = list(range(count)) if esc_order is None else list(esc_order)
+    if sorted(esc_order) != list(range(count)):
+        raise ValueError(f"esc_order must be a permutation of 0..{count - 1}, got {esc_order}")
+    # The inverses of the reader's conversions (T, F and the half turns are their own inverses).
+    flip = np.array([1.0, -1.0, -1.0])
+    quat = _np_quat.multiply(_np_quat.multiply(np.broadcast_to(_Q_T, (n, 4)), log.quat), _Q_F)
+    topics: dict[str, Any] = {
+        "vehicle_attitude": (
+            [("float", "q", 4)],
+            {"timestamp": us, "q": quat[:, [3, 0, 1, 2]]},
+        ),
+        "vehicle_local_position": (
+            [("float", c, 1) for c in ("x", "y", "z", "vx", "vy", "vz")],
+            dict(
+                timestamp=us,
+                **dict(zip(("x", "y", "z"), _ned_to_enu(np.asarray(log.pos)).T, strict=True)),
+                **dict(zip(("vx", "vy", "vz"), _ned_to_enu(np.asarray(log.vel)).T, strict=True)),
+            ),
+        ),
+        "actuator_armed": ([("uint8_t", "armed", 1)], {"timestamp": us[[0, -1]], "armed": [1, 0]}),
+    }
+    if getattr(log, "omega", None) is not None:
+        topics["vehicle_angular_velocity"] = (
+            [("float", "xyz", 3)],
+            {"timestamp": us, "xyz": np.asarray(log.omega) * flip},
+        )
+    if getattr(log, "accel", None) is not None:
+        topics["sensor_combined"] = (
+            [("float", "accelerometer_m_s2", 3)],
+            {"timestamp": us, "accelerometer_m_s2": np.asarray(log.accel) * flip},
+        )
+    rpm = np.rint(rotors / _RPM).astype(np.int64)
+    reports = [
+        [{"esc_rpm": int(rpm[k, m]), "actuator_function": 101 + m} for m in esc_order]
+        for k in range(n)
+    ]
+    topics["struct:esc_report"] = (
+        [("int32_t", "esc_rpm", 1), ("uint8_t", "actuator_function", 1)],
+        None,
+    )
+    topics["esc_status"] = (
+        [("uint8_t", "esc_count", 1), ("struct:esc_report", "esc", count)],
+        {"timestamp": us, "esc_count": np.full(n, count), "esc": reports},
+    )
+    write_topics(Path(path), topics, start_us=int(start_us))
