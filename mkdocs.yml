@@ -92,6 +92,7 @@ nav:
       - System identification: notebooks/04_system_identification.ipynb
       - Car, sizing and motors: notebooks/05_car_sizing_motors.ipynb
       - Wind: notebooks/06_wind.ipynb
+      - PX4 logs: notebooks/07_px4_logs.ipynb
   - API reference:
       - Overview: api/index.md
       - jaxquad: api/jaxquad.md

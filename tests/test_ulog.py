@@ -194,3 +194,35 @@ def test_a_flight_written_as_a_ulog_reads_back(tmp_path):
     np.testing.assert_allclose(cols("w1", "w2", "w3", "w4"), log.rotor_speed, atol=0.06)
     with pytest.raises(ValueError, match="esc_order must be a permutation"):
         ulog.write_ulog(path, log, esc_order=[0, 0, 1, 2])
+
+
+def test_an_older_log_with_rates_beside_the_attitude_and_pwm_outputs(tmp_path):
+    """The 2016-era schema: rates in vehicle_attitude (rollspeed, pitchspeed, yawspeed), no
+    vehicle_angular_velocity, motors as PWM in actuator_outputs scaled by PWM_MAIN_MINn /
+    PWM_MAIN_MAX (a per-channel value where set, the global one, else 1000-2000 us)."""
+    p, states, force = _flight(steps=200)
+    topics = flight_topics(states, force, 2e-3, [0, 1, 2, 3], armed=None)
+    fields, rows = topics.pop("vehicle_attitude")
+    rates = states.omega @ F
+    rows = dict(rows, rollspeed=rates[:, 0], pitchspeed=rates[:, 1], yawspeed=rates[:, 2])
+    fields = fields + [("float", n, 1) for n in ("rollspeed", "pitchspeed", "yawspeed")]
+    topics["vehicle_attitude"] = (fields, rows)
+    del topics["vehicle_angular_velocity"], topics["esc_status"], topics["struct:esc_report"]
+    u = np.linspace(0.1, 0.9, len(states.pos))[:, None] * np.array([1.0, 0.9, 0.8, 0.7])
+    lo = np.array([1100.0, 1000.0, 1000.0, 1000.0])  # channel 1 has its own minimum
+    hi = np.array([1900.0, 1900.0, 1900.0, 1900.0])
+    pwm = np.column_stack([lo + u * (hi - lo), np.full(len(u), 1500.0)])  # a fifth: a servo
+    stamps = np.rint(np.arange(len(u)) * 2e-3 * 1e6).astype(np.int64) + 2_000_000
+    topics["actuator_outputs"] = (
+        [("uint32_t", "noutputs", 1), ("float", "output", 5)],
+        {"timestamp": stamps, "noutputs": np.full(len(u), 5), "output": pwm},
+    )
+    path = tmp_path / "old.ulg"
+    write_ulog(path, topics, params={"PWM_MAIN_MIN1": 1100, "PWM_MAIN_MAX": 1900})
+    flight = ulog.read_ulog(path)
+    assert flight.rotors == "u" and flight.sources["p q r"] == "vehicle_attitude"
+    k = np.rint((flight.column("t") - 1.0) / 2e-3).astype(int)
+    rates = np.column_stack([flight.column(c) for c in ("p", "q", "r")])
+    np.testing.assert_allclose(rates, states.omega[k], atol=1e-5)
+    got = np.column_stack([flight.column(f"u{i}") for i in (1, 2, 3, 4)])
+    np.testing.assert_allclose(got, u[k], atol=1e-5)
