@@ -226,3 +226,20 @@ def test_an_older_log_with_rates_beside_the_attitude_and_pwm_outputs(tmp_path):
     np.testing.assert_allclose(rates, states.omega[k], atol=1e-5)
     got = np.column_stack([flight.column(f"u{i}") for i in (1, 2, 3, 4)])
     np.testing.assert_allclose(got, u[k], atol=1e-5)
+
+
+def test_a_log_with_a_gap_is_read_and_the_gap_reported(tmp_path):
+    p, states, force = _flight(steps=300)
+    topics = flight_topics(states, force, 2e-3, [0, 1, 2, 3], armed=None)
+    fields, rows = topics["vehicle_attitude"]
+    keep = np.ones(len(rows["timestamp"]), bool)
+    keep[100:150] = False  # 0.1 s without attitude from t = 1.198 s
+    topics["vehicle_attitude"] = (fields, {k: np.asarray(v)[keep] for k, v in rows.items()})
+    path = tmp_path / "gap.ulg"
+    write_ulog(path, topics)
+    flight = ulog.read_ulog(path)
+    assert len(flight.table) == keep.sum()
+    (start, length), *others = flight.gaps
+    assert not others and start == pytest.approx(1.198) and length == pytest.approx(0.102)
+    rc, out, err = run(["convert", path, "--out", tmp_path / "gap.csv"])
+    assert rc == 0 and "gap: 0.102 s without samples from 1.198 s" in out, (out, err)
