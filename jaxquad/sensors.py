@@ -252,8 +252,8 @@ class Measured(Policy):
 
     `key` is a PRNG key (2,), or one per vehicle (N, 2) (`vehicle_keys`): those are the
     policy's per-vehicle leaves in `jaxquad.batch_rollout` (`Policy.axes`). The reading of
-    step m uses ``fold_in(key, m + 1)`` alone, so the same key gives the same noise in any
-    batch, block or device. With every noise zero, the flight is that of
+    step m draws ``normal(fold_in(key, m + 1), (5, 3))`` alone, so the same key gives the
+    same noise in any batch, block or device. With every noise zero, the flight is that of
     ``SampleAndHold(policy, dt)``: the true state read once per step.
     """
 
@@ -286,9 +286,12 @@ class Measured(Policy):
         dt = jnp.asarray(dt, dtype)
         count = memory.count + 1
         key = jax.random.fold_in(jnp.asarray(self.key, jnp.uint32), count)
+        # One draw for the reading (bias walk, gyro, position, attitude, velocity): a single
+        # generator call per step compiles and runs faster than five.
+        draws = jax.random.normal(key, (5, 3), dtype)
 
         def normal(i):
-            return jax.random.normal(jax.random.fold_in(key, i), (3,), dtype)
+            return draws[i]
 
         imu = self.imu
         cutoff = jnp.asarray(imu.cutoff, dtype)
