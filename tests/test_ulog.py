@@ -243,3 +243,21 @@ def test_a_log_with_a_gap_is_read_and_the_gap_reported(tmp_path):
     assert not others and start == pytest.approx(1.198) and length == pytest.approx(0.102)
     rc, out, err = run(["convert", path, "--out", tmp_path / "gap.csv"])
     assert rc == 0 and "gap: 0.102 s without samples from 1.198 s" in out, (out, err)
+
+
+def test_logs_are_cut_at_their_gaps_for_identification():
+    """A rotor speed is held until the next sample, so a log is fitted apart on each side of
+    a gap (longer than five median periods); a stretch too short to fit is dropped."""
+    from jaxquad.sysid.logs import split_at_gaps
+
+    t = np.concatenate(
+        [np.arange(100) * 0.01, 1.5 + np.arange(10) * 0.01, 2.0 + np.arange(60) * 0.01]
+    )
+    n = len(t)
+    log = jq.FlightLog(
+        t=t, rotor_speed=np.ones((n, 4)), pos=np.zeros((n, 3)), quat=np.tile([0, 0, 0, 1.0], (n, 1))
+    )
+    parts = split_at_gaps(log)
+    assert [p.num_samples for p in parts] == [100, 60]
+    np.testing.assert_array_equal(parts[1].t, t[110:])
+    assert len(split_at_gaps(log.slice(0, 100))) == 1

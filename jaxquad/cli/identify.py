@@ -17,7 +17,7 @@ from jaxquad.errors import UserError
 from jaxquad.multirotor.params import params_to_dict, write_params_toml
 from jaxquad.plots.fit import plot_fit
 from jaxquad.sysid.fit import identify
-from jaxquad.sysid.logs import ROTOR_UNITS, read_log
+from jaxquad.sysid.logs import ROTOR_UNITS, read_log, split_at_gaps
 from jaxquad.sysid.parameters import FIT_GROUPS, fit_names
 from jaxquad.sysid.result import write_fit_json
 
@@ -151,7 +151,18 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         if name not in PRESETS:
             raise UserError(f"--preset {name}: unknown preset (available: {', '.join(PRESETS)})")
         params = preset(name, dtype=jnp.float64)
-    logs = [read_log(p, params.num_rotors, rotor_units=args.rotor_units) for p in args.logs]
+    logs = []
+    for path in args.logs:
+        log = read_log(path, params.num_rotors, rotor_units=args.rotor_units)
+        if path.suffix.lower() == ".ulg":  # a PX4 log's dropouts: fit the parts apart
+            parts = split_at_gaps(log)
+            if len(parts) != 1 and not args.quiet:
+                print(f"{path}: cut at its gaps into {len(parts)} segments", file=sys.stderr)
+            if not parts:
+                raise UserError(f"{path}: no stretch of 20 samples without a gap")
+            logs += parts
+        else:
+            logs.append(log)
     progress = _Progress(1 + args.adam_steps + args.max_iterations, not args.quiet)
     try:
         result = identify(

@@ -31,6 +31,7 @@ logs and `flights` generates flights with a known truth.
 from jaxquad.plots.fit import plot_fit
 from jaxquad.sysid.equation_error import equation_error
 from jaxquad.sysid.fit import identify
+from jaxquad.sysid.logs import split_at_gaps
 from jaxquad.sysid.parameters import FIT_GROUPS, SCALARS, fit_names, scalar_value, with_scalars
 from jaxquad.sysid.result import FitResult, write_fit_json
 from jaxquad.sysid.shooting import Windows, make_windows, shooting_loss
@@ -49,4 +50,5 @@ __all__ = [
     "make_windows",
     "plot_fit",
     "write_fit_json",
+    "split_at_gaps",
 ]

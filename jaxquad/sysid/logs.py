@@ -29,6 +29,7 @@ from jaxquad.io import read_csv_table_lines
 __all__ = [
     "FlightLog",
     "read_log",
+    "split_at_gaps",
     "write_log",
     "log_columns",
     "ROTOR_UNITS",
@@ -378,3 +379,17 @@ def read_log(
         accel=take(acc_cols),
         source=str(path),
     )
+
+
+def split_at_gaps(log: FlightLog, factor: float = 5.0, min_samples: int = 20) -> list[FlightLog]:
+    """The log cut where the time between two samples exceeds `factor` times its median:
+    the rotor speed of the sample before a gap would otherwise be held across it. Segments
+    of fewer than `min_samples` samples are dropped."""
+    step = np.diff(log.t)
+    cuts = np.nonzero(step > factor * np.median(step))[0] + 1
+    bounds = [0, *cuts.tolist(), log.num_samples]
+    return [
+        log.slice(a, b)
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True)
+        if b - a >= min_samples
+    ]

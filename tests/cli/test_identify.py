@@ -54,18 +54,23 @@ def test_identify_command(tmp_path, flight):
 
 def test_identify_reads_a_px4_log_with_esc_rotor_speeds(tmp_path, flight):
     """The noisy flight logged as PX4 would (NED/FRD, ESCs wired out of motor order, rotor
-    speeds in whole rpm) and identified from the .ulg directly: the tolerances of the noisy
-    CSV (k_thrust 1 %, Ixx and Iyy 3 %, k_torque/Izz 3 %)."""
+    speeds in whole rpm, a dropout) and identified from the .ulg directly, cut at the
+    dropout: the tolerances of the noisy CSV (k_thrust 1 %, Ixx and Iyy 3 %, k_torque/Izz
+    3 %)."""
     pytest.importorskip("pyulog")
     from ulog_writer import flight_topics, write_ulog
 
     noisy = add_noise(flight, NoiseModel(), 21)
     topics = flight_topics(noisy, noisy.accel, 1.0 / 200.0, esc_order=[1, 3, 0, 2], armed=None)
+    fields, rows = topics["vehicle_attitude"]
+    keep = np.ones(len(rows["timestamp"]), bool)
+    keep[1000:1040] = False  # a 0.2 s dropout: the log is fitted on each side of it
+    topics["vehicle_attitude"] = (fields, {k: np.asarray(v)[keep] for k, v in rows.items()})
     log = tmp_path / "flight.ulg"
     write_ulog(log, topics)
     out = tmp_path / "fit.json"
     rc, _, err = _run(["identify", log, "--preset", "seed004", "--out", out])
-    assert rc == 0, err
+    assert rc == 0 and "cut at its gaps into 2 segments" in err, err
     fit = json.loads(out.read_text())
     assert abs(fit["k_thrust"] / TRUTH["k_thrust"] - 1) < 0.01
     for axis, name in enumerate(("Ixx", "Iyy")):
