@@ -47,6 +47,66 @@ def identify(
     params: Params,
     logs: FlightLog | Sequence[FlightLog],
     fit: str | Sequence[str] = ("k_thrust", "k_torque", "inertia"),
+    **options,
+) -> FitResult:
+    """Fit vehicle parameters to flight logs (equation error, then multiple-shooting output
+    error, then uncertainty); see the module docstring and `_identify` for the options.
+
+    Logs of motor commands (`FlightLog.commands`: u1..uR, no rotor speeds) are fitted through
+    the motor-command model of `jaxquad.sysid.commands`: the curve's shape first, then the
+    parameters on the speeds it gives, with w_max taken as the prior's; the result's
+    `identifiable` then holds what does not depend on that choice: ``hover_command``,
+    ``thrust_slope_at_hover`` (N per unit command, one rotor), ``k_torque/k_thrust``, and,
+    extrapolated beyond the commands flown, ``k_thrust*w_max^2`` (N) and the curve
+    (``motor_curve_a``, ``idle_fraction``).
+    """
+    logs = [logs] if isinstance(logs, FlightLog) else list(logs)
+    if not any(log.commands for log in logs):
+        return _identify(params, logs, fit, **options)
+    if not all(log.commands for log in logs):
+        raise UserError(
+            "logs of rotor speeds and logs of motor commands cannot be fitted together "
+            "(their speed scales differ)"
+        )
+    from jaxquad.sysid import commands
+
+    start_time = time.perf_counter()
+    names = fit_names(fit)
+    w_max = commands.speed_scale(params)
+    report = options.get("progress") or (lambda *a: None)
+    report("motor curve", 0, 1, float("nan"))
+    a, idle, chi2 = commands.fit_motor_curve(params, logs, names, w_max)
+    report("motor curve", 1, 1, chi2)
+    speeds = [commands.as_speeds(log, a, idle, w_max) for log in logs]
+    result = _identify(params, speeds, fit, **options)
+    k = float(np.asarray(result.params.k_thrust))
+    b = float(np.asarray(result.params.k_torque))
+    hover = commands.hover_command(result.params, k, a, idle, w_max)
+    extra = {
+        "hover_command": hover,
+        "thrust_slope_at_hover": commands.thrust_slope(k, a, idle, w_max, hover),
+        "k_thrust*w_max^2": k * w_max**2,
+        "k_torque/k_thrust": b / k,
+        "motor_curve_a": a,
+        "idle_fraction": idle,
+    }
+    result.identifiable.update(extra)
+    result.identifiable_stderr.update(dict.fromkeys(extra))
+    result.notes.insert(
+        0,
+        f"motor commands without rotor speeds: w = w_idle + (w_max - w_idle) (a u + (1 - a) "
+        f"u^2) with a = {a:.3g}, w_idle = {idle:.3g} w_max, and w_max = {w_max:.6g} rad/s "
+        "taken from the prior (a log of commands cannot tell k_thrust from w_max: k_thrust and "
+        "k_torque are for that w_max; use the identifiable combinations)",
+    )
+    result.seconds = time.perf_counter() - start_time
+    return result
+
+
+def _identify(
+    params: Params,
+    logs: FlightLog | Sequence[FlightLog],
+    fit: str | Sequence[str] = ("k_thrust", "k_torque", "inertia"),
     *,
     window: float = 0.4,
     rotor_timing: str = "auto",
@@ -57,8 +117,7 @@ def identify(
     hold_rtol: float = 0.5,
     progress: Callable[[str, int, int, float], None] | None = None,
 ) -> FitResult:
-    """Fit vehicle parameters to flight logs (equation error, then multiple-shooting output
-    error, then uncertainty); see the module docstring.
+    """`identify` of logs with rotor speeds.
 
     Args:
       params: the prior vehicle: known parameters (mass, geometry, ...) and the starting

@@ -60,6 +60,8 @@ class FlightLog:
       accel: (N, 3) accelerometer: specific force (non-gravitational force / mass) in the body
         frame, m/s^2, or None.
       source: the file name, for messages.
+      commands: `rotor_speed` holds normalised motor commands in [0, 1] (columns u1..uR: a
+        log without rotor speeds; see `jaxquad.sysid.commands`), not rad/s.
     """
 
     t: np.ndarray
@@ -70,6 +72,7 @@ class FlightLog:
     omega: np.ndarray | None = None
     accel: np.ndarray | None = None
     source: str = "log"
+    commands: bool = False
 
     def __post_init__(self) -> None:
         n = np.shape(self.t)[0]
@@ -119,7 +122,7 @@ def log_columns(log: FlightLog) -> list[str]:
         cols += list(_QUAT)
     if log.omega is not None:
         cols += list(_RATES)
-    cols += [f"w{i + 1}" for i in range(log.num_rotors)]
+    cols += [f"{'u' if log.commands else 'w'}{i + 1}" for i in range(log.num_rotors)]
     if log.quat is not None:
         cols += list(_EULER)
     if log.accel is not None:
@@ -211,17 +214,13 @@ def _read_npz(path: Path, name: str) -> tuple[list[str], np.ndarray, list[str]]:
 
 def _read_ulog(path: Path, name: str, rotor_units: str) -> tuple[list[str], np.ndarray, list[str]]:
     """The columns of a PX4 log converted by `jaxquad.sysid.ulog.read_ulog` (the armed part,
-    rotor i = PX4 Motor i); 'where' labels samples by their time."""
+    rotor i = PX4 Motor i; w1..wR from ESC telemetry, else u1..uR); 'where' labels samples by
+    their time."""
     from jaxquad.sysid.ulog import read_ulog
 
     if rotor_units != "rad/s":
         raise UserError(f"{name}: --rotor-units: a ULog's ESC speeds are read in rpm already")
     flight = read_ulog(path)
-    if flight.rotors != "w":
-        raise UserError(
-            f"{name}: no rotor speeds (ESC telemetry, esc_status): the log has normalised motor "
-            "commands only, and identification needs rotor speeds w1..wR"
-        )
     where = [f"t = {t:.6f} s" for t in flight.column("t")]
     return list(flight.columns), flight.table, where
 
@@ -286,14 +285,27 @@ def read_log(
 
     if "t" not in col:
         raise UserError(f"{name}: {where_header}missing column 't'")
-    rotor_cols = sorted(
-        (c for c in header if c.startswith("w") and c[1:].isdigit()), key=lambda c: int(c[1:])
-    )
+
+    def numbered(prefix):
+        return sorted(
+            (c for c in header if c.startswith(prefix) and c[1:].isdigit()),
+            key=lambda c: int(c[1:]),
+        )
+
+    rotor_cols = numbered("w")
+    # Without rotor speeds, normalised motor commands u1..uR (see jaxquad.sysid.commands).
+    commands = not rotor_cols and bool(numbered("u"))
+    prefix = "u" if commands else "w"
+    if commands:
+        rotor_cols = numbered("u")
     if num_rotors is None:
         num_rotors = len(rotor_cols)
         if num_rotors == 0:
-            raise UserError(f"{name}: {where_header}missing rotor speed columns w1..wR")
-    expected = [f"w{i + 1}" for i in range(num_rotors)]
+            raise UserError(
+                f"{name}: {where_header}missing rotor speed columns w1..wR (or motor commands "
+                "u1..uR)"
+            )
+    expected = [f"{prefix}{i + 1}" for i in range(num_rotors)]
     missing = [c for c in expected if c not in col]
     if missing:
         raise UserError(
@@ -344,7 +356,14 @@ def read_log(
         raise UserError(
             f"{name}: {where[k]}: time does not increase (t = {t[k]:.9g} after {t[k - 1]:.9g})"
         )
-    w = take(expected) * ROTOR_UNITS[rotor_units]
+    w = take(expected) * (1.0 if commands else ROTOR_UNITS[rotor_units])
+    outside = np.argwhere((w < 0) | (w > 1)) if commands else np.empty((0, 2), int)
+    if outside.size:
+        row, rotor = outside[0]
+        raise UserError(
+            f"{name}: {where[row]}: motor command {w[row, rotor]:.6g} in column 'u{rotor + 1}' "
+            "is outside [0, 1]"
+        )
     neg = np.argwhere(w < 0)
     if neg.size:
         row, rotor = neg[0]
@@ -378,6 +397,7 @@ def read_log(
         omega=take(rate_cols),
         accel=take(acc_cols),
         source=str(path),
+        commands=commands,
     )
 
 

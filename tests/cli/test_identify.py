@@ -77,13 +77,7 @@ def test_identify_reads_a_px4_log_with_esc_rotor_speeds(tmp_path, flight):
         assert abs(fit["inertia"][axis][axis] / TRUTH[name] - 1) < 0.03, name
     ratio = fit["k_torque"] / fit["inertia"][2][2]
     assert abs(ratio / (TRUTH["k_torque"] / TRUTH["Izz"]) - 1) < 0.03
-    # A log of normalised commands alone is refused in one line.
-    commands = tmp_path / "commands.ulg"
-    write_ulog(
-        commands, flight_topics(noisy, noisy.accel, 1.0 / 200.0, [0, 1, 2, 3], "u", armed=None)
-    )
-    rc, _, err = _run(["identify", commands, "--preset", "seed004", "--out", out])
-    assert rc == 2 and "no rotor speeds" in err and err.count("\n") == 1, err
+
 
 
 # --------------------------------------------------------------------------- refusals
@@ -134,3 +128,50 @@ def test_identify_refuses_a_log_of_another_vehicle(tmp_path):
     rc, _, err = _run(["identify", path, "--preset", "hexacopter", "--out", tmp_path / "f.json"])
     assert rc == 2
     assert "missing column 'w5'" in err and "6 rotors" in err and str(path) in err
+
+
+def test_identify_reads_a_px4_log_of_motor_commands_alone():
+    """No ESC telemetry: normalised commands through a motor curve unknown to the fit (a = 0.65,
+    idle 6 % of a w_max 20 % above the prior's). What a log of commands fixes is found within
+    3 %: the hover command, the thrust slope there, Ixx and Iyy (this short flight leaves
+    k_torque and Izz to their ratio)."""
+    pytest.importorskip("pyulog")
+    import tempfile
+    from pathlib import Path
+
+    from ulog_writer import flight_topics, write_ulog
+
+    from jaxquad.sysid import commands
+
+    prior = jaxquad.preset("crazyflie")
+    truth = prior.replace(
+        k_thrust=1.15 * prior.k_thrust, inertia=prior.inertia * np.array([1.2, 0.9, 1.3])
+    )
+    a, idle, w_max = 0.65, 0.06, 1.2 * float(prior.rotor_speed_max)
+    flight = jaxquad.add_noise(
+        jaxquad.generate_flight(truth, duration=8.0, rate=200.0, seed=3, imu=True),
+        jaxquad.NoiseModel(),
+        seed=4,
+    )
+    # The command of each logged speed: the root in [0, 1] of the curve.
+    qa, qb, qc = (1 - idle) * (1 - a), (1 - idle) * a, idle - flight.rotor_speed / w_max
+    u = (-qb + np.sqrt(qb * qb - 4 * qa * qc)) / (2 * qa)
+    topics = flight_topics(flight.replace(rotor_speed=u * 3000.0), flight.accel, 1 / 200.0,
+                           [0, 1, 2, 3], rotor="commands", armed=None)  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        log, out = Path(tmp) / "commands.ulg", Path(tmp) / "fit.json"
+        write_ulog(log, topics)
+        rc, _, err = _run(["identify", log, "--preset", "crazyflie", "--out", out, "--quiet"])
+        assert rc == 0, err
+        fit = json.loads(out.read_text())
+    k = float(truth.k_thrust)
+    hover = commands.hover_command(truth, k, a, idle, w_max)
+    want = {
+        "hover_command": hover,
+        "thrust_slope_at_hover": commands.thrust_slope(k, a, idle, w_max, hover),
+    }
+    for name, value in want.items():
+        assert abs(fit["identifiable"][name] / value - 1) < 0.03, (name, fit["identifiable"])
+    for i in range(2):
+        assert abs(fit["inertia"][i][i] / float(truth.inertia[i, i]) - 1) < 0.03
+    assert "motor commands without rotor speeds" in " ".join(fit["notes"])
