@@ -79,7 +79,6 @@ def test_identify_reads_a_px4_log_with_esc_rotor_speeds(tmp_path, flight):
     assert abs(ratio / (TRUTH["k_torque"] / TRUTH["Izz"]) - 1) < 0.03
 
 
-
 # --------------------------------------------------------------------------- refusals
 
 
