@@ -127,3 +127,20 @@ def test_bad_units_refused(tmp_path):
     write_log(path, _log())
     with pytest.raises(UserError, match="--rotor-units"):
         read_log(path, 4, rotor_units="deg/s")
+
+
+def test_a_log_of_motor_commands_is_read_as_commands(tmp_path):
+    """u1..uR without w columns: commands in [0, 1] (a value outside is refused with its line
+    and column, and so is a rotor unit, which commands do not have)."""
+    path = tmp_path / "u.csv"
+    rows = ["t,x,y,z,qx,qy,qz,qw,u1,u2,u3,u4"]
+    rows += [f"{0.01 * i},0,0,1,0,0,0,1,0.5,0.5,0.5,0.{i}" for i in range(5)]
+    path.write_text("\n".join(rows) + "\n")
+    log = read_log(path)
+    assert log.commands and log.num_rotors == 4
+    np.testing.assert_allclose(log.rotor_speed[:, 3], [0.0, 0.1, 0.2, 0.3, 0.4])
+    path.write_text(path.read_text().replace("0.5,0.5,0.5,0.3", "0.5,1.5,0.5,0.3"))
+    with pytest.raises(UserError, match=r"line 5: motor command 1.5 in column 'u2'"):
+        read_log(path)
+    with pytest.raises(UserError, match="motor commands u1..uR, not speeds"):
+        read_log(path, rotor_units="rpm")

@@ -298,6 +298,10 @@ def read_log(
     prefix = "u" if commands else "w"
     if commands:
         rotor_cols = numbered("u")
+    if commands and rotor_units != "rad/s":
+        raise UserError(
+            f"{name}: --rotor-units {rotor_units}: the log has motor commands u1..uR, not speeds"
+        )
     if num_rotors is None:
         num_rotors = len(rotor_cols)
         if num_rotors == 0:
