@@ -343,3 +343,27 @@ def test_bad_inputs_refused(flight):
     imu = flight.replace(pos=None, quat=None, vel=None)
     with pytest.raises(UserError, match="drag"):
         sysid.identify(PRIOR, imu, ("k_thrust", "drag"))
+
+
+def test_a_huber_loss_keeps_outliers_from_pulling_the_fit():
+    """2 % of the samples with position glitches of 0.3 m and rate glitches of 2 rad/s: least
+    squares is pulled (k_torque, Ixx or Izz off by more than 3 %), the Huber loss is not (every
+    parameter within 1 %)."""
+    flight = jaxquad.generate_flight(TRUE, duration=6.0, rate=100.0, seed=3)
+    noisy = jaxquad.add_noise(flight, jaxquad.NoiseModel(), seed=7)
+    rng = np.random.default_rng(0)
+    rows = rng.choice(noisy.num_samples, size=noisy.num_samples // 50, replace=False)
+    pos, omega = noisy.pos.copy(), noisy.omega.copy()
+    pos[rows] += rng.normal(0.0, 0.3, (len(rows), 3))
+    omega[rows] += rng.normal(0.0, 2.0, (len(rows), 3))
+    glitched = noisy.replace(pos=pos, omega=omega)
+    fits = {
+        loss: jaxquad.identify(PRIOR, glitched, ("k_thrust", "k_torque", "inertia"), loss=loss)
+        for loss in ("l2", "huber")
+    }
+    error = {k: {n: abs(f.values[n] / TRUTH[n] - 1) for n in FIT} for k, f in fits.items()}
+    assert max(error["l2"].values()) > 0.03, error["l2"]
+    assert max(error["huber"].values()) < 0.01, error["huber"]
+    assert any("Huber loss" in note for note in fits["huber"].notes)
+    with pytest.raises(jaxquad.UserError, match="--loss cauchy: choose l2 or huber"):
+        jaxquad.identify(PRIOR, glitched, ("k_thrust",), loss="cauchy")

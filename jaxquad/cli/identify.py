@@ -97,6 +97,13 @@ def add_identify_parser(sub: Any) -> None:
         "better, else zoh",
     )
     p.add_argument(
+        "--loss",
+        choices=["l2", "huber"],
+        default="l2",
+        help="l2 (default): least squares; huber: residuals beyond 1.345 noise levels count "
+        "linearly, so that outliers (sensor glitches) do not pull the fit",
+    )
+    p.add_argument(
         "--window",
         metavar="S",
         type=number("positive"),
@@ -171,6 +178,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
             names,
             window=args.window,
             rotor_timing=args.rotor_timing,
+            loss=args.loss,
             adam_steps=args.adam_steps,
             max_iterations=args.max_iterations,
             max_rows=args.max_rows or None,

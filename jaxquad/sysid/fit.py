@@ -3,6 +3,7 @@ of the estimate."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -31,6 +32,9 @@ from jaxquad.sysid.shooting import _window_spans, make_windows
 from jaxquad.sysid.solver import _adam, _Coords, _covariance, _levenberg_marquardt, _Problem
 
 Array = jax.Array
+
+
+HUBER_DELTA = 1.345  # noise levels: 95 % efficiency on Gaussian residuals
 
 
 def _combination(a: str, b: str, ratio: float) -> tuple[str, float]:
@@ -115,6 +119,7 @@ def _identify(
     max_rows: int | None = 12000,
     identifiable_rtol: float = 0.1,
     hold_rtol: float = 0.5,
+    loss: str = "l2",
     progress: Callable[[str, int, int, float], None] | None = None,
 ) -> FitResult:
     """`identify` of logs with rotor speeds.
@@ -138,11 +143,16 @@ def _identify(
         poorly determined, with the combinations of parameters the data do fix.
       hold_rtol: one whose relative standard error exceeds this (the data cannot separate it
         from the others) is held at its prior value; the combination is what to use.
+      loss: "l2" (least squares) or "huber": residuals beyond HUBER_DELTA (1.345) noise
+        levels count linearly, not quadratically (iteratively reweighted), so that outliers
+        (glitches, dropouts of a sensor) do not pull the fit.
       progress: called as ``progress(stage, i, n, loss)`` while it runs.
 
     Returns:
       A `FitResult`.
     """
+    if loss not in ("l2", "huber"):
+        raise UserError(f"--loss {loss}: choose l2 or huber")
     start_time = time.perf_counter()
     report = progress or (lambda *a: None)
     logs = [logs] if isinstance(logs, FlightLog) else list(logs)
@@ -229,6 +239,26 @@ def _identify(
         problem, u, z, lin, free, max_iterations, report, history
     )
     iterations = adam_iterations + lm_iterations
+    if loss == "huber":
+        # Iteratively reweighted: each residual's weight scaled by sqrt(min(1, delta / |r|)),
+        # r in noise levels of the unscaled weights; a few rounds settle the weights.
+        weight0 = problem.windows.weight
+        factor = np.ones(np.shape(weight0))
+        for _ in range(4):
+            r = np.abs(lin.res) / np.where(factor > 0, factor, 1.0)
+            factor = np.sqrt(np.minimum(1.0, HUBER_DELTA / np.maximum(r, 1e-300)))
+            problem.windows = dataclasses.replace(
+                problem.windows, weight=weight0 * jnp.asarray(factor, weight0.dtype)
+            )
+            lin = problem.linearize(u, z)
+            u, z, lin, more = _levenberg_marquardt(
+                problem, u, z, lin, free, max_iterations, report, history
+            )
+            iterations += more
+        outliers = float(np.mean(factor[np.asarray(weight0) > 0] < 1.0))
+        notes.append(
+            f"Huber loss: {outliers:.1%} of the residuals beyond {HUBER_DELTA} noise levels"
+        )
 
     # 3. Uncertainty and identifiability.
     n_free_states = problem.nz * problem.num_w
