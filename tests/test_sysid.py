@@ -367,3 +367,27 @@ def test_a_huber_loss_keeps_outliers_from_pulling_the_fit():
     assert any("Huber loss" in note for note in fits["huber"].notes)
     with pytest.raises(jaxquad.UserError, match="--loss cauchy: choose l2 or huber"):
         jaxquad.identify(PRIOR, glitched, ("k_thrust",), loss="cauchy")
+
+
+def test_a_late_rotor_signal_is_found_and_realigned():
+    """Rotor speeds logged 25 ms late (ESC telemetry): read as logged, the fit is off by more
+    than 3 %; with motor_delay="auto" the delay is found within 2 ms and the parameters meet
+    the noisy-log tolerances (k_thrust 1 %, Ixx and Iyy 3 %, k_torque/Izz 3 %)."""
+    flight = jaxquad.add_noise(
+        jaxquad.generate_flight(TRUE, duration=6.0, rate=100.0, seed=3), jaxquad.NoiseModel(), 7
+    )
+    late = np.column_stack(
+        [np.interp(flight.t - 0.025, flight.t, flight.rotor_speed[:, j]) for j in range(4)]
+    )
+    lagged = flight.replace(rotor_speed=late)
+    as_logged = jaxquad.identify(PRIOR, lagged, ("k_thrust", "k_torque", "inertia"))
+    assert max(abs(as_logged.values[n] / TRUTH[n] - 1) for n in FIT) > 0.03
+    fit = jaxquad.identify(PRIOR, lagged, ("k_thrust", "k_torque", "inertia"), motor_delay="auto")
+    assert abs(fit.identifiable["motor_delay"] - 0.025) < 0.002
+    assert abs(fit.values["k_thrust"] / TRUTH["k_thrust"] - 1) < 0.01
+    for n in ("Ixx", "Iyy"):
+        assert abs(fit.values[n] / TRUTH[n] - 1) < 0.03, n
+    ratio = fit.values["k_torque"] / fit.values["Izz"]
+    assert abs(ratio / (TRUTH["k_torque"] / TRUTH["Izz"]) - 1) < 0.03
+    with pytest.raises(jaxquad.UserError, match="at most 0.1 s either way"):
+        jaxquad.identify(PRIOR, lagged, ("k_thrust",), motor_delay=0.5)

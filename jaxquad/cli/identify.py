@@ -47,6 +47,18 @@ class _Progress(Progress):
             self.line(f"jaxquad identify: {stage} {i}/{n} loss {loss:.6g}")
 
 
+def _motor_delay(text: str) -> float | str:
+    if text == "auto":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise UserError(f"--motor-delay {text}: a number of seconds or auto") from None
+    if not math.isfinite(value):
+        raise UserError(f"--motor-delay {text}: a number of seconds or auto")
+    return value
+
+
 def add_identify_parser(sub: Any) -> None:
     """Add the `identify` subcommand to an argparse subparsers object."""
     from jaxquad.cli.options import integer, number
@@ -95,6 +107,13 @@ def add_identify_parser(sub: Any) -> None:
         help="zoh: row i holds on [t_i, t_i+1) (the log format); state: row i acted over "
         "[t_i-1, t_i) (a simulated trajectory); auto (default): the one that fits clearly "
         "better, else zoh",
+    )
+    p.add_argument(
+        "--motor-delay",
+        metavar="S|auto",
+        default="0",
+        help="s by which the rotor signal lags the other channels (ESC telemetry arrives "
+        "late; at most 0.1 either way), or auto: found by the equation error (default 0)",
     )
     p.add_argument(
         "--loss",
@@ -179,6 +198,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
             window=args.window,
             rotor_timing=args.rotor_timing,
             loss=args.loss,
+            motor_delay=_motor_delay(args.motor_delay),
             adam_steps=args.adam_steps,
             max_iterations=args.max_iterations,
             max_rows=args.max_rows or None,

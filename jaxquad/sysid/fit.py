@@ -51,10 +51,17 @@ def identify(
     params: Params,
     logs: FlightLog | Sequence[FlightLog],
     fit: str | Sequence[str] = ("k_thrust", "k_torque", "inertia"),
+    *,
+    motor_delay: float | str = 0.0,
     **options,
 ) -> FitResult:
     """Fit vehicle parameters to flight logs (equation error, then multiple-shooting output
     error, then uncertainty); see the module docstring and `_identify` for the options.
+
+    motor_delay: s by which the logged rotor signal lags the other channels (ESC telemetry
+    arrives late): the fit reads it that much earlier. "auto" finds it in
+    [-MAX_MOTOR_DELAY, MAX_MOTOR_DELAY] by the equation error (a grid, then a golden-section
+    search) and reports it as ``identifiable["motor_delay"]``.
 
     Logs of motor commands (`FlightLog.commands`: u1..uR, no rotor speeds) are fitted through
     the motor-command model of `jaxquad.sysid.commands`: the curve's shape first, then the
@@ -65,6 +72,8 @@ def identify(
     (``motor_curve_a``, ``idle_fraction``).
     """
     logs = [logs] if isinstance(logs, FlightLog) else list(logs)
+    if motor_delay != 0.0:
+        return _with_motor_delay(params, logs, fit, motor_delay, options)
     if not any(log.commands for log in logs):
         return _identify(params, logs, fit, **options)
     if not all(log.commands for log in logs):
@@ -104,6 +113,59 @@ def identify(
         "k_torque are for that w_max; use the identifiable combinations)",
     )
     result.seconds = time.perf_counter() - start_time
+    return result
+
+
+MAX_MOTOR_DELAY = 0.1  # s
+
+
+def _delayed(log: FlightLog, delay: float) -> FlightLog:
+    """The log with its rotor signal read `delay` s later (linear between samples, held at
+    the ends): the signal of a stream that lags the others by `delay`, realigned."""
+    w = np.asarray(log.rotor_speed, np.float64)
+    t = np.asarray(log.t, np.float64)
+    shifted = np.column_stack([np.interp(t + delay, t, w[:, j]) for j in range(w.shape[1])])
+    return log.replace(rotor_speed=shifted)
+
+
+def _with_motor_delay(params, logs, fit, motor_delay, options) -> FitResult:
+    from jaxquad.sysid.equation_error import _equation_error
+    from jaxquad.sysid.prepare import _prepare
+
+    if motor_delay == "auto":
+        names = fit_names(fit)
+
+        def loss(delay: float) -> float:
+            preps = [_prepare(_delayed(log, delay), "zoh") for log in logs]
+            return _equation_error(params, preps, names, 0.3)[1]
+
+        grid = np.linspace(-MAX_MOTOR_DELAY, MAX_MOTOR_DELAY, 21)
+        values = [loss(d) for d in grid]
+        i = int(np.argmin(values))
+        lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
+        golden = (math.sqrt(5.0) - 1.0) / 2.0
+        a, b = hi - golden * (hi - lo), lo + golden * (hi - lo)
+        fa, fb = loss(a), loss(b)
+        while hi - lo > 2e-4:
+            if fa < fb:
+                hi, b, fb = b, a, fa
+                a = hi - golden * (hi - lo)
+                fa = loss(a)
+            else:
+                lo, a, fa = a, b, fb
+                b = lo + golden * (hi - lo)
+                fb = loss(b)
+        delay = 0.5 * (lo + hi)
+    else:
+        if isinstance(motor_delay, bool) or not isinstance(motor_delay, (int, float)):
+            raise UserError(f"--motor-delay {motor_delay!r}: a number of seconds or auto")
+        delay = float(motor_delay)
+        if not abs(delay) <= MAX_MOTOR_DELAY:
+            raise UserError(f"--motor-delay {delay:g}: at most {MAX_MOTOR_DELAY:g} s either way")
+    result = identify(params, [_delayed(log, delay) for log in logs], fit, **options)
+    result.identifiable["motor_delay"] = delay
+    result.identifiable_stderr["motor_delay"] = None
+    result.notes.insert(0, f"rotor signal read {delay * 1e3:.1f} ms later than logged")
     return result
 
 

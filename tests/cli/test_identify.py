@@ -108,6 +108,9 @@ def test_identify_refuses_bad_log_in_one_line(tmp_path, case):
         (["--rotor-units", "deg"], "--rotor-units"),
         (["--window", "-1"], "--window"),
         (["--params", "missing.toml"], "missing.toml"),
+        (["--motor-delay", "soon"], "--motor-delay soon: a number of seconds or auto"),
+        (["--motor-delay", "0.5"], "--motor-delay 0.5: at most 0.1 s either way"),
+        (["--loss", "cauchy"], "--loss"),
     ],
 )
 def test_identify_refuses_bad_options(tmp_path, argv, expected):
