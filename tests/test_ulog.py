@@ -4,6 +4,7 @@ commands) read back to the flight, and bad logs refused in one line."""
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from pathlib import Path
@@ -73,7 +74,14 @@ def test_the_sample_log_matches_its_raw_messages_converted_by_hand():
     assert np.all((u >= 0) & (u <= 1))
 
 
-def _flight(dt=2e-3, steps=750):
+def _flight(steps=750):
+    """The first `steps` steps of one flight (compiled once for every test)."""
+    p, states, force = _whole_flight()
+    return p, jax.tree.map(lambda x: x[: steps + 1], states), force[: steps + 1]
+
+
+@functools.cache
+def _whole_flight(dt=2e-3, steps=750):
     """A Crazyflie on a circle under SE(3): states at every step, and the rotor speeds."""
     p = jq.preset("crazyflie")
     ref = jq.trajectory.circle(0.5, 0.0, steps * dt, (-0.5, 0.0))
@@ -88,7 +96,7 @@ def test_a_jaxquad_flight_logged_as_px4_reads_back_to_the_flight(tmp_path, rotor
     actuator_function says which motor): read back, every column is the flight's, the rotors
     within rpm rounding, in rotor order (and reordered by a motor map)."""
     dt = 2e-3
-    p, states, force = _flight(dt)
+    p, states, force = _flight()
     path = tmp_path / "flight.ulg"
     topics = flight_topics(states, force, dt, esc_order=[2, 0, 3, 1], rotor=rotor, every=EVERY)
     write_ulog(path, topics)
