@@ -26,6 +26,7 @@ __all__ = [
     "trajectory_columns",
     "trajectory_table",
     "write_trajectory",
+    "write_table",
     "read_controls",
     "controls_to_steps",
     "read_init",
@@ -84,9 +85,14 @@ def _atomic_write(path: Path, write: Any) -> None:
 
 def write_trajectory(path: str | Path, t: np.ndarray, states: State) -> None:
     """Write saved states as a trajectory CSV or NPZ (chosen by the suffix)."""
-    path = Path(path)
-    table = trajectory_table(t, states)
     columns = trajectory_columns(np.shape(states.rotor_speed)[-1])
+    write_table(path, columns, trajectory_table(t, states))
+
+
+def write_table(path: str | Path, columns: Sequence[str], table: np.ndarray) -> None:
+    """Write named columns as CSV (header row) or NPZ (one array per column), by the
+    suffix, atomically; errors name the --out option."""
+    path = Path(path)
     if path.suffix.lower() == ".csv":
 
         def write(tmp: Path) -> None:

@@ -423,29 +423,9 @@ def ulog_info(path: str | Path) -> dict[str, Any]:
 
 def write_flight(path: str | Path, flight: ULogFlight) -> None:
     """Write a converted log as CSV or NPZ (by the suffix), readable by the user's group."""
-    from jaxquad.io import _atomic_write
+    from jaxquad.io import write_table
 
-    path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix == ".csv":
-
-        def write(tmp: Path) -> None:
-            with open(tmp, "w", newline="", encoding="utf-8") as fh:
-                fh.write(",".join(flight.columns) + "\n")
-                np.savetxt(fh, flight.table, delimiter=",", fmt="%.17g")
-
-    elif suffix == ".npz":
-
-        def write(tmp: Path) -> None:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, **{c: flight.table[:, i] for i, c in enumerate(flight.columns)})
-
-    else:
-        raise UserError(f"--out {path}: output must end in .csv or .npz")
-    try:
-        _atomic_write(path, write)
-    except OSError as exc:
-        raise UserError(f"--out {path}: cannot write ({exc.strerror or exc})") from None
+    write_table(path, flight.columns, flight.table)
 
 
 # Writing: jaxquad flights as PX4 logs (for PX4's tools: Flight Review, PlotJuggler, pyulog).
