@@ -391,3 +391,29 @@ def test_a_late_rotor_signal_is_found_and_realigned():
     assert abs(ratio / (TRUTH["k_torque"] / TRUTH["Izz"]) - 1) < 0.03
     with pytest.raises(jaxquad.UserError, match="at most 0.1 s either way"):
         jaxquad.identify(PRIOR, lagged, ("k_thrust",), motor_delay=0.5)
+
+
+def test_constant_imu_biases_are_fitted_per_log():
+    """An accelerometer reading 0.25 to 0.4 m/s^2 off and a gyroscope 0.01 to 0.02 rad/s off
+    on each axis: the equation error, which takes the IMU as read, is more than 2 % off in
+    k_thrust; with imu_bias=True the biases are found (within 4 standard errors) and the
+    parameters meet the noisy-log tolerances (k_thrust 1 %, Ixx and Iyy 3 %,
+    k_torque/Izz 3 %)."""
+    flight = jaxquad.generate_flight(TRUE, duration=6.0, rate=100.0, seed=3, imu=True)
+    noisy = jaxquad.add_noise(flight, jaxquad.NoiseModel(), seed=7)
+    accel_bias, gyro_bias = np.array([0.25, -0.2, 0.4]), np.array([0.02, -0.015, 0.01])
+    biased = noisy.replace(accel=noisy.accel + accel_bias, omega=noisy.omega + gyro_bias)
+    fit = jaxquad.identify(PRIOR, biased, ("k_thrust", "k_torque", "inertia"), imu_bias=True)
+    assert abs(fit.equation_error["k_thrust"] / TRUTH["k_thrust"] - 1) > 0.02
+    assert abs(fit.values["k_thrust"] / TRUTH["k_thrust"] - 1) < 0.01
+    for n in ("Ixx", "Iyy"):
+        assert abs(fit.values[n] / TRUTH[n] - 1) < 0.03, n
+    ratio = fit.identifiable["k_torque/Izz"] / RATIO
+    assert abs(ratio - 1) < 0.03
+    (bias,) = fit.imu_bias
+    for key, truth in (("accel", accel_bias), ("gyro", gyro_bias)):
+        error = np.abs(np.asarray(bias[key]) - truth)
+        assert np.all(error < 4 * np.asarray(bias[f"{key}_stderr"])), (key, bias)
+    assert fit.to_dict()["imu_bias"] == fit.imu_bias
+    with pytest.raises(UserError, match="--imu-bias needs positions and attitude"):
+        jaxquad.identify(PRIOR, biased.replace(pos=None, quat=None), ("k_thrust",), imu_bias=True)

@@ -200,6 +200,11 @@ def test_a_flight_written_as_a_ulog_reads_back(tmp_path):
     np.testing.assert_allclose(cols("p", "q", "r"), log.omega, atol=1e-5)
     np.testing.assert_allclose(cols("ax", "ay", "az"), log.accel, atol=1e-5)
     np.testing.assert_allclose(cols("w1", "w2", "w3", "w4"), log.rotor_speed, atol=0.06)
+    # A vehicle whose rotor i is PX4 Motor motor_map[i - 1]: identify --motor-map.
+    mapped = jq.read_log(path, 4, motor_map=(2, 4, 1, 3))
+    np.testing.assert_allclose(mapped.rotor_speed, log.rotor_speed[:, [1, 3, 0, 2]], atol=0.06)
+    with pytest.raises(jq.UserError, match="not a permutation"):
+        jq.read_log(path, 4, motor_map=(1, 1, 2, 3))
     with pytest.raises(ValueError, match="esc_order must be a permutation"):
         ulog.write_ulog(path, log, esc_order=[0, 0, 1, 2])
 

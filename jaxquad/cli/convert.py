@@ -10,19 +10,9 @@ from typing import Any
 from jaxquad.errors import UserError
 
 
-def _motor_map(text: str) -> tuple[int, ...]:
-    try:
-        values = tuple(int(part) for part in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected comma-separated PX4 motor numbers (e.g. 3,1,4,2), got {text!r}"
-        ) from None
-    return values
-
-
 def add_convert_parser(sub: Any) -> None:
     """Add the `convert` subcommand to an argparse subparsers object."""
-    from jaxquad.cli.options import vector
+    from jaxquad.cli.options import motor_map, vector
 
     p = sub.add_parser(
         "convert",
@@ -38,7 +28,7 @@ def add_convert_parser(sub: Any) -> None:
     p.add_argument(
         "--motor-map",
         metavar="M1,M2,...",
-        type=_motor_map,
+        type=motor_map,
         help="rotor i is PX4 Motor M_i (a permutation of 1..R; default rotor i = Motor i)",
     )
     p.add_argument(

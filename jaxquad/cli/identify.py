@@ -61,7 +61,7 @@ def _motor_delay(text: str) -> float | str:
 
 def add_identify_parser(sub: Any) -> None:
     """Add the `identify` subcommand to an argparse subparsers object."""
-    from jaxquad.cli.options import integer, number
+    from jaxquad.cli.options import integer, motor_map, number
 
     p = sub.add_parser(
         "identify",
@@ -114,6 +114,19 @@ def add_identify_parser(sub: Any) -> None:
         default="0",
         help="s by which the rotor signal lags the other channels (ESC telemetry arrives "
         "late; at most 0.1 either way), or auto: found by the equation error (default 0)",
+    )
+    p.add_argument(
+        "--motor-map",
+        metavar="M1,M2,...",
+        type=motor_map,
+        help="PX4 logs (.ulg): rotor i is PX4 Motor M_i (a permutation of 1..R; default "
+        "rotor i = Motor i)",
+    )
+    p.add_argument(
+        "--imu-bias",
+        action="store_true",
+        help="also fit a constant accelerometer and gyroscope bias per log (needs positions "
+        "and attitude in the logs; recommended for real IMUs)",
     )
     p.add_argument(
         "--loss",
@@ -179,7 +192,9 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         params = preset(name, dtype=jnp.float64)
     logs = []
     for path in args.logs:
-        log = read_log(path, params.num_rotors, rotor_units=args.rotor_units)
+        log = read_log(
+            path, params.num_rotors, rotor_units=args.rotor_units, motor_map=args.motor_map
+        )
         if path.suffix.lower() == ".ulg":  # a PX4 log's dropouts: fit the parts apart
             parts = split_at_gaps(log)
             if len(parts) != 1 and not args.quiet:
@@ -198,6 +213,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
             window=args.window,
             rotor_timing=args.rotor_timing,
             loss=args.loss,
+            imu_bias=args.imu_bias,
             motor_delay=_motor_delay(args.motor_delay),
             adam_steps=args.adam_steps,
             max_iterations=args.max_iterations,

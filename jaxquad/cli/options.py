@@ -105,6 +105,17 @@ def name_list(known: tuple[str, ...]) -> Callable[[str], tuple[str, ...]]:
     return parse
 
 
+def motor_map(text: str) -> tuple[int, ...]:
+    """--motor-map M1,M2,...: PX4 motor numbers (checked as a permutation by the reader)."""
+    try:
+        values = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated PX4 motor numbers (e.g. 3,1,4,2), got {text!r}"
+        ) from None
+    return values
+
+
 def add_vehicle_options(parser: argparse.ArgumentParser) -> None:
     """--preset NAME | --params FILE."""
     group = parser.add_mutually_exclusive_group()

@@ -29,7 +29,14 @@ from jaxquad.sysid.parameters import (
 from jaxquad.sysid.prepare import _prepare
 from jaxquad.sysid.result import FitResult
 from jaxquad.sysid.shooting import _window_spans, make_windows
-from jaxquad.sysid.solver import _adam, _Coords, _covariance, _levenberg_marquardt, _Problem
+from jaxquad.sysid.solver import (
+    _BIAS_SCALE,
+    _adam,
+    _Coords,
+    _covariance,
+    _levenberg_marquardt,
+    _Problem,
+)
 
 Array = jax.Array
 
@@ -182,6 +189,7 @@ def _identify(
     identifiable_rtol: float = 0.1,
     hold_rtol: float = 0.5,
     loss: str = "l2",
+    imu_bias: bool = False,
     progress: Callable[[str, int, int, float], None] | None = None,
 ) -> FitResult:
     """`identify` of logs with rotor speeds.
@@ -208,6 +216,9 @@ def _identify(
       loss: "l2" (least squares) or "huber": residuals beyond HUBER_DELTA (1.345) noise
         levels count linearly, not quadratically (iteratively reweighted), so that outliers
         (glitches, dropouts of a sensor) do not pull the fit.
+      imu_bias: also fit a constant accelerometer and gyroscope bias per log (reading = truth
+        + bias; needs positions and attitude in every log, against which the IMU is
+        calibrated), reported in `FitResult.imu_bias`.
       progress: called as ``progress(stage, i, n, loss)`` while it runs.
 
     Returns:
@@ -226,6 +237,11 @@ def _identify(
             raise UserError(
                 f"{log.source}: {log.num_rotors} rotor columns but the vehicle has "
                 f"{params.num_rotors} rotors"
+            )
+        if imu_bias and not log.has_pose:
+            raise UserError(
+                f"{log.source}: --imu-bias needs positions and attitude in the log (the IMU's "
+                "biases are found against them)"
             )
         if not log.has_pose and any(n.startswith(("drag_", "rotor_drag_")) for n in names):
             raise UserError(
@@ -269,11 +285,28 @@ def _identify(
         start["motor_tau"] = 0.02
     ref = np.array([start[n] if n in _LOG_SPACE else scalar_value(params, n) for n in names])
     scale = np.array([_nominal_scale(params, n) for n in names])
-    coords = _Coords(names, ref, scale, np.array([n in _LOG_SPACE for n in names]))
-    prior_values = np.array([scalar_value(params, n) for n in names])
+    # Per log, 6 IMU biases after the parameters (held at 0 for channels not logged).
+    bias_names: list[str] = []
+    bias_free: list[bool] = []
+    if imu_bias:
+        for li, log in enumerate(logs):
+            tag = "" if len(logs) == 1 else f"[{li}]"
+            bias_names += [f"{s}_bias_{a}{tag}" for s in ("accel", "gyro") for a in "xyz"]
+            bias_free += [log.accel is not None] * 3 + [log.omega is not None] * 3
+    n_bias = len(bias_names)
+    coords = _Coords(
+        (*names, *bias_names),
+        np.concatenate([ref, np.zeros(n_bias)]),
+        np.concatenate([scale, np.tile(_BIAS_SCALE, n_bias // 6)]),
+        np.array([n in _LOG_SPACE for n in names] + [False] * n_bias),
+        biases=n_bias,
+    )
+    n_all = len(coords.names)
+    prior_values = np.array([scalar_value(params, n) for n in names] + [0.0] * n_bias)
     if "motor_tau" in names and prior_values[names.index("motor_tau")] <= 0:
         prior_values[names.index("motor_tau")] = 0.02
     u_prior = coords.to_u(prior_values)
+    # Biases: a faint pull toward 0 (1 m/s^2, 0.1 rad/s).
     prior_sigma = np.where(coords.log, 2.0, 10.0)
     windows, spans = make_windows(preps, window, dtype, max_rows)
     num_all = len(_window_spans(preps, window))
@@ -292,11 +325,11 @@ def _identify(
         (u_prior, 1.0 / prior_sigma**2),
         rotor_states=base.terms.motor_lag,
     )
-    u = coords.to_u(np.array([start[n] for n in names]))
+    u = coords.to_u(np.array([start[n] for n in names] + [0.0] * n_bias))
     z = np.zeros((problem.num_w, problem.nz))
     history: list[tuple[str, float]] = []
     u, lin, adam_iterations = _adam(problem, u, z, adam_steps, report, history)
-    free = np.ones(len(names), bool)
+    free = np.array([True] * len(names) + bias_free, bool)
     u, z, lin, lm_iterations = _levenberg_marquardt(
         problem, u, z, lin, free, max_iterations, report, history
     )
@@ -324,7 +357,7 @@ def _identify(
 
     # 3. Uncertainty and identifiability.
     n_free_states = problem.nz * problem.num_w
-    dof = max(problem.n_residuals - len(names) - n_free_states, 1)
+    dof = max(problem.n_residuals - int(free.sum()) - n_free_states, 1)
 
     def covariance(lin, free):
         """Covariance of u (zero rows and columns for held parameters) and the data loss.
@@ -336,7 +369,7 @@ def _identify(
         """
         sub = np.ix_(free, free)
         hess, scores = problem.hessian(lin, z)
-        cov = np.zeros((len(names), len(names)))
+        cov = np.zeros((n_all, n_all))
         k = int(free.sum())
         if problem.num_w >= 2 * k + 2:
             g = scores[:, free]
@@ -350,7 +383,7 @@ def _identify(
         """The covariance in relative changes of every parameter (log space for positive
         ones; linear ones relative to their size or typical scale)."""
         values = coords.values_np(np.asarray(u))
-        t = np.where(coords.log, 1.0, scale / np.maximum(np.abs(values), scale))
+        t = np.where(coords.log, 1.0, coords.scale / np.maximum(np.abs(values), coords.scale))
         return cov * np.outer(t, t)
 
     def relative_se(cov, u):
@@ -363,8 +396,9 @@ def _identify(
     identifiable_se: dict[str, float | None] = {}
     order = [names.index(n) for n in _FIX_PREFERENCE if n in names]
     settled = ~free.copy()  # parameters already reported on
+    settled[len(names) :] = True  # biases are nuisance parameters: never held
     combinations: dict[str, tuple[int, int, float]] = {}  # name: (i, j, r) for p_i / p_j^r
-    for _ in range(len(names)):
+    for _ in range(n_all):
         rse = relative_se(cov, u)
         rse[settled | ~free] = 0.0
         worst = int(np.argmax(rse))
@@ -375,9 +409,9 @@ def _identify(
         open_ = free & ~settled
         cov_rel = relative(cov, u)
         _, evecs = np.linalg.eigh(cov_rel[np.ix_(open_, open_)])
-        direction = np.zeros(len(names))
+        direction = np.zeros(n_all)
         direction[open_] = evecs[:, -1]
-        members = [i for i in range(len(names)) if open_[i] and abs(direction[i]) > 0.25]
+        members = [i for i in range(n_all) if open_[i] and abs(direction[i]) > 0.25]
         if worst not in members:
             members.append(worst)
         chosen = next((i for i in order if i in members), worst)
@@ -387,7 +421,7 @@ def _identify(
         for i in members:
             if i == chosen or not (coords.log[i] and coords.log[chosen]):
                 continue
-            c = np.zeros(len(names))
+            c = np.zeros(n_all)
             c[i], c[chosen] = 1.0, -direction[i] / direction[chosen]
             combo_se = math.sqrt(max(float(c @ cov @ c), 0.0))
             if combo_se < min(0.5 * rse[i], 0.5 * rse[worst], identifiable_rtol):
@@ -442,7 +476,7 @@ def _identify(
     values_u = np.asarray(u)
     values = coords.values_np(values_u)
     se_u = np.sqrt(np.clip(np.diag(cov), 0, None))
-    se = np.where(coords.log, values * se_u, scale * se_u)
+    se = np.where(coords.log, values * se_u, coords.scale * se_u)
     stderr: dict[str, float | None] = {}
     for i, n in enumerate(names):
         if free[i]:
@@ -464,7 +498,7 @@ def _identify(
     if "k_torque" in names and "Izz" in names:
         combinations.setdefault("k_torque/Izz", (names.index("k_torque"), names.index("Izz"), 1.0))
     for label, (i, j, r) in combinations.items():
-        c = np.zeros(len(names))
+        c = np.zeros(n_all)
         c[i], c[j] = 1.0, -r
         identifiable[label] = float(values[i] / values[j] ** r)
         se_log = math.sqrt(max(float(c @ cov @ c), 0.0))
@@ -494,6 +528,23 @@ def _identify(
         rotor_timing=timing,
         sources=[log.source for log in logs],
     )
+    if imu_bias:
+        result.imu_bias = []
+        for li, log in enumerate(logs):
+            at = len(names) + 6 * li
+            entry: dict[str, list[float] | None] = {}
+            for key, off, logged in (("accel", 0, log.accel), ("gyro", 3, log.omega)):
+                sl = slice(at + off, at + off + 3)
+                entry[key] = None if logged is None else [float(v) for v in values[sl]]
+                entry[f"{key}_stderr"] = None if logged is None else [float(v) for v in se[sl]]
+            result.imu_bias.append(entry)
+            if log.accel is not None or log.omega is not None:
+                parts = [
+                    f"{key} ({', '.join(f'{v:.3g}' for v in entry[key])})"
+                    for key in ("accel", "gyro")
+                    if entry[key] is not None
+                ]
+                notes.append(f"{log.source}: IMU biases fitted: " + ", ".join(parts))
     result.predictions = _predictions(problem, lin, spans, preps)
     result.seconds = time.perf_counter() - start_time
     return result

@@ -212,7 +212,9 @@ def _read_npz(path: Path, name: str) -> tuple[list[str], np.ndarray, list[str]]:
     return header, data, [f"row {i + 1}" for i in range(data.shape[0])]
 
 
-def _read_ulog(path: Path, name: str, rotor_units: str) -> tuple[list[str], np.ndarray, list[str]]:
+def _read_ulog(
+    path: Path, name: str, rotor_units: str, motor_map=None
+) -> tuple[list[str], np.ndarray, list[str]]:
     """The columns of a PX4 log converted by `jaxquad.sysid.ulog.read_ulog` (the armed part,
     rotor i = PX4 Motor i; w1..wR from ESC telemetry, else u1..uR); 'where' labels samples by
     their time."""
@@ -220,7 +222,7 @@ def _read_ulog(path: Path, name: str, rotor_units: str) -> tuple[list[str], np.n
 
     if rotor_units != "rad/s":
         raise UserError(f"{name}: --rotor-units: a ULog's ESC speeds are read in rpm already")
-    flight = read_ulog(path)
+    flight = read_ulog(path, motor_map=motor_map)
     where = [f"t = {t:.6f} s" for t in flight.column("t")]
     return list(flight.columns), flight.table, where
 
@@ -247,6 +249,7 @@ def read_log(
     *,
     rotor_units: str = "rad/s",
     option: str = "",
+    motor_map: Sequence[int] | None = None,
 ) -> FlightLog:
     """Read and validate a flight log (CSV or NPZ with the column names of docs/identification.md).
 
@@ -258,6 +261,8 @@ def read_log(
         the w columns.
       rotor_units: "rad/s" or "rpm" (converted to rad/s).
       option: prefix of messages (e.g. the command-line option that named the file).
+      motor_map: a PX4 log's rotor order: rotor i (1-based) is PX4 Motor ``motor_map[i - 1]``
+        (`.ulg` only; default rotor i = Motor i).
 
     Raises:
       UserError: naming the file, the line (CSV; the header is line 1) or row (NPZ) and the
@@ -271,8 +276,10 @@ def read_log(
         )
     path = Path(path)
     name = f"{option} {path}" if option else str(path)
+    if motor_map is not None and path.suffix.lower() != ".ulg":
+        raise UserError(f"{name}: --motor-map applies to PX4 logs (.ulg); reorder w1..wR instead")
     if path.suffix.lower() == ".ulg":
-        header, data, where = _read_ulog(path, name, rotor_units)
+        header, data, where = _read_ulog(path, name, rotor_units, motor_map)
         where_header = ""
     elif path.suffix.lower() == ".npz":
         header, data, where = _read_npz(path, name)

@@ -39,6 +39,9 @@ class FitResult:
       history: (stage, loss) per iteration. equation_error: the starting values.
       noise: per log, the noise level estimated for each measured channel.
       rotor_timing: how rotor speed rows were aligned ("zoh" or "state").
+      imu_bias: with ``imu_bias=True``, per log ``{"accel": [bx, by, bz] (m/s^2), "gyro":
+        [..] (rad/s), "accel_stderr": .., "gyro_stderr": ..}`` (None for a channel not logged;
+        reading = truth + bias, body axes); else None.
     """
 
     params: Params
@@ -58,6 +61,7 @@ class FitResult:
     noise: list[dict[str, float]]
     rotor_timing: str
     sources: list[str]
+    imu_bias: list[dict[str, Any]] | None = None
     predictions: list[dict[str, np.ndarray]] = dataclasses.field(repr=False, default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
@@ -99,6 +103,8 @@ class FitResult:
                 "logs": self.sources,
             }
         )
+        if self.imu_bias is not None:
+            out["imu_bias"] = self.imu_bias
         return out
 
 

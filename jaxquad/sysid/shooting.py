@@ -36,6 +36,7 @@ class Windows:
       quat: (W, K, 4) measured attitude (identity where missing).
       weight: (W, K, 15) 1 / noise level of each residual (0 where missing or padding).
       pos0, vel0, quat0, omega0: (W, 3|4) reference start states (smoothed measurements).
+      log_select: (W, L) one-hot: the log each window comes from (for per-log IMU biases).
     """
 
     w: Array
@@ -50,6 +51,7 @@ class Windows:
     vel0: Array
     quat0: Array
     omega0: Array
+    log_select: Array
 
 
 # Units of the start-state corrections z (12,): position, velocity, attitude, rates.
@@ -107,6 +109,7 @@ def make_windows(
         "vel0": np.zeros((num_w, 3)),
         "quat0": np.zeros((num_w, 4)),
         "omega0": np.zeros((num_w, 3)),
+        "log_select": np.zeros((num_w, len(preps))),
     }
     for i, (li, s, k) in enumerate(spans):
         prep, log = preps[li], preps[li].log
@@ -134,24 +137,27 @@ def make_windows(
         out["vel0"][i] = prep.vel[s]
         out["quat0"][i] = prep.quat[s]
         out["omega0"][i] = prep.omega[s]
+        out["log_select"][i, li] = 1.0
     return Windows(**{k: jnp.asarray(v, dtype) for k, v in out.items()}), spans
 
 
-def _start_state(win: Windows, z: Array) -> State:
-    """A window's start state: the reference plus the correction z[:12] in _Z_SCALE units."""
+def _start_state(win: Windows, z: Array, gyro_bias: Array | float = 0.0) -> State:
+    """A window's start state: the reference plus the correction z[:12] in _Z_SCALE units
+    (the reference rates read by a gyroscope with `gyro_bias`)."""
     dz = z[:12] * jnp.asarray(_Z_SCALE, z.dtype)
     half = 0.5 * dz[6:9]
     dq = normalize_quat(jnp.concatenate([half, jnp.ones((1,), z.dtype)]))
     quat = normalize_quat(quat_multiply(win.quat0, dq))
     # With motor lag the rotors' own start speeds are unknowns too (z[12:], rad/s).
     rotor = win.w[0] if z.shape[0] == 12 else win.w[0] + z[12:]
-    return State(win.pos0 + dz[0:3], win.vel0 + dz[3:6], quat, win.omega0 + dz[9:12], rotor)
+    omega = win.omega0 - gyro_bias + dz[9:12]
+    return State(win.pos0 + dz[0:3], win.vel0 + dz[3:6], quat, omega, rotor)
 
 
-def _simulate(params: Params, win: Windows, z: Array, substeps: int) -> State:
+def _simulate(params: Params, win: Windows, z: Array, substeps: int, gyro_bias=0.0) -> State:
     """States at the K rows of one window, simulated from its start state (RK4)."""
     w = win.w
-    state0 = _start_state(win, z)
+    state0 = _start_state(win, z, gyro_bias)
 
     def one(state, inputs):
         w_k, dt_k = inputs
@@ -171,9 +177,16 @@ def _specific_force(params: Params, state: State, command: Array) -> Array:
     return force / params.mass
 
 
-def _window_residuals(params: Params, win: Windows, z: Array, substeps: int) -> Array:
-    """(K, 15) weighted residuals of one window: prediction minus measurement."""
-    states = _simulate(params, win, z, substeps)
+def _window_residuals(
+    params: Params, win: Windows, z: Array, substeps: int, bias: Array | None = None
+) -> Array:
+    """(K, 15) weighted residuals of one window: prediction minus measurement.
+
+    bias: (6,) constant accelerometer and gyroscope biases of the window's log (m/s^2,
+    rad/s; reading = truth + bias), or None for none.
+    """
+    accel_bias, gyro_bias = (0.0, 0.0) if bias is None else (bias[:3], bias[3:])
+    states = _simulate(params, win, z, substeps, gyro_bias)
     q_err = jax.vmap(lambda qm, qs: quat_multiply(quat_conjugate(qm), qs))(win.quat, states.quat)
     att = 2.0 * q_err[:, :3] * jnp.where(q_err[:, 3:] < 0, -1.0, 1.0)
     acc = jax.vmap(lambda s, c: _specific_force(params, s, c))(states, win.w)
@@ -182,8 +195,8 @@ def _window_residuals(params: Params, win: Windows, z: Array, substeps: int) -> 
             states.pos - win.pos,
             att,
             states.vel - win.vel,
-            states.omega - win.omega,
-            acc - win.accel,
+            states.omega + gyro_bias - win.omega,
+            acc + accel_bias - win.accel,
         ],
         axis=-1,
     )

@@ -17,6 +17,9 @@ from jaxquad.sysid.shooting import _Z_PRIOR, Windows, _window_residuals
 
 Array = jax.Array
 
+# Units of the IMU bias coordinates: accelerometer m/s^2, gyroscope rad/s.
+_BIAS_SCALE = np.array([0.1] * 3 + [0.01] * 3)
+
 
 def _coord_values(names, log, ref, scale, u) -> dict[str, Array]:
     """Parameter values of optimiser coordinates u (traceable): log space where `log`."""
@@ -31,13 +34,22 @@ def _coord_values(names, log, ref, scale, u) -> dict[str, Array]:
 
 
 def _linearize_impl(base, ref, scale, windows, u, z_all, *, names, log, substeps):
-    """Residuals and their forward-mode Jacobian in (u, z), reduced per window."""
-    p = len(names)
+    """Residuals and their forward-mode Jacobian in (u, z), reduced per window.
+
+    u holds the parameters of `names`, then, when longer, 6 IMU biases per log (accelerometer,
+    gyroscope; in _BIAS_SCALE units).
+    """
+    p = u.shape[0]
+    n_par = len(names)
 
     def window(win, z):
         def f(x):
-            params = with_scalars(base, _coord_values(names, log, ref, scale, x[:p]))
-            return _window_residuals(params, win, x[p:], substeps)
+            params = with_scalars(base, _coord_values(names, log, ref, scale, x[:n_par]))
+            bias = None
+            if p > n_par:
+                per_log = x[n_par:p].reshape(-1, 6) * jnp.asarray(_BIAS_SCALE, x.dtype)
+                bias = win.log_select @ per_log
+            return _window_residuals(params, win, x[p:], substeps, bias)
 
         x = jnp.concatenate([u, z])
         r, jvp = jax.linearize(f, x)
@@ -67,9 +79,15 @@ class _Coords:
     ref: np.ndarray  # value at u = 0
     scale: np.ndarray  # linear ones: value = ref + scale u
     log: np.ndarray  # bool
+    biases: int = 0  # trailing IMU bias coordinates (not vehicle parameters)
+
+    @property
+    def params(self) -> tuple[str, ...]:
+        """Names of the vehicle parameters (u's leading entries)."""
+        return self.names[: len(self.names) - self.biases]
 
     def values(self, u: Array) -> dict[str, Array]:
-        return _coord_values(self.names, tuple(bool(b) for b in self.log), self.ref, self.scale, u)
+        return _coord_values(self.params, tuple(bool(b) for b in self.log), self.ref, self.scale, u)
 
     def values_np(self, u: np.ndarray) -> np.ndarray:
         return np.where(self.log, self.ref * np.exp(u), self.ref + self.scale * u)
@@ -81,7 +99,8 @@ class _Coords:
 
     def lower(self) -> np.ndarray:
         """Lower bounds in u (non-negative linear parameters)."""
-        nonneg = np.array([not n.startswith("I") for n in self.names]) & ~self.log
+        signed = [n.startswith("I") or "bias" in n for n in self.names]
+        nonneg = ~np.array(signed) & ~self.log
         return np.where(nonneg, -self.ref / self.scale, -np.inf)
 
 
@@ -143,8 +162,8 @@ class _Problem:
             self.windows,
             jnp.asarray(u, self.dtype),
             jnp.asarray(z, self.dtype),
-            names=c.names,
-            log=tuple(bool(b) for b in c.log),
+            names=c.params,
+            log=tuple(bool(b) for b in c.log[: len(c.params)]),
             substeps=self.substeps,
         )
         a, b, c, gz, gu, res = (np.asarray(x, np.float64) for x in out)

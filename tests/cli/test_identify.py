@@ -54,13 +54,15 @@ def test_identify_command(tmp_path, flight):
 
 def test_identify_reads_a_px4_log_with_esc_rotor_speeds(tmp_path, flight):
     """The noisy flight logged as PX4 would (NED/FRD, ESCs wired out of motor order, rotor
-    speeds in whole rpm, a dropout) and identified from the .ulg directly, cut at the
-    dropout: the tolerances of the noisy CSV (k_thrust 1 %, Ixx and Iyy 3 %, k_torque/Izz
-    3 %)."""
+    speeds in whole rpm, a dropout, an IMU with constant biases) and identified from the
+    .ulg directly with --imu-bias, cut at the dropout: the tolerances of the noisy CSV
+    (k_thrust 1 %, Ixx and Iyy 3 %, k_torque/Izz 3 %), and each segment's biases found."""
     pytest.importorskip("pyulog")
     from ulog_writer import flight_topics, write_ulog
 
     noisy = add_noise(flight, NoiseModel(), 21)
+    accel_bias, gyro_bias = np.array([0.2, -0.3, 0.25]), np.array([0.015, 0.01, -0.02])
+    noisy = noisy.replace(accel=noisy.accel + accel_bias, omega=noisy.omega + gyro_bias)
     topics = flight_topics(noisy, noisy.accel, 1.0 / 200.0, esc_order=[1, 3, 0, 2], armed=None)
     fields, rows = topics["vehicle_attitude"]
     keep = np.ones(len(rows["timestamp"]), bool)
@@ -69,9 +71,13 @@ def test_identify_reads_a_px4_log_with_esc_rotor_speeds(tmp_path, flight):
     log = tmp_path / "flight.ulg"
     write_ulog(log, topics)
     out = tmp_path / "fit.json"
-    rc, _, err = _run(["identify", log, "--preset", "seed004", "--out", out])
+    rc, _, err = _run(["identify", log, "--preset", "seed004", "--out", out, "--imu-bias"])
     assert rc == 0 and "cut at its gaps into 2 segments" in err, err
     fit = json.loads(out.read_text())
+    assert len(fit["imu_bias"]) == 2
+    for segment in fit["imu_bias"]:  # in FLU, as the truth's
+        np.testing.assert_allclose(segment["accel"], accel_bias, atol=0.02)
+        np.testing.assert_allclose(segment["gyro"], gyro_bias, atol=0.006)
     assert abs(fit["k_thrust"] / TRUTH["k_thrust"] - 1) < 0.01
     for axis, name in enumerate(("Ixx", "Iyy")):
         assert abs(fit["inertia"][axis][axis] / TRUTH[name] - 1) < 0.03, name
@@ -111,6 +117,8 @@ def test_identify_refuses_bad_log_in_one_line(tmp_path, case):
         (["--motor-delay", "soon"], "--motor-delay soon: a number of seconds or auto"),
         (["--motor-delay", "0.5"], "--motor-delay 0.5: at most 0.1 s either way"),
         (["--loss", "cauchy"], "--loss"),
+        (["--motor-map", "2,1,4,3"], "--motor-map applies to PX4 logs (.ulg)"),
+        (["--motor-map", "2,one"], "--motor-map: expected comma-separated PX4 motor numbers"),
     ],
 )
 def test_identify_refuses_bad_options(tmp_path, argv, expected):
