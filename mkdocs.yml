@@ -82,6 +82,7 @@ nav:
       - System identification: identification.md
       - PX4 flight logs: px4-logs.md
       - Monte-Carlo studies: sweeps.md
+      - Controller tuning: tuning.md
       - Car, sizing, motors: models.md
       - Performance: performance.md
       - Development and the fast layer: development.md
@@ -93,6 +94,7 @@ nav:
       - Car, sizing and motors: notebooks/05_car_sizing_motors.ipynb
       - Wind: notebooks/06_wind.ipynb
       - PX4 logs: notebooks/07_px4_logs.ipynb
+      - Controller tuning: notebooks/08_tuning.ipynb
   - API reference:
       - Overview: api/index.md
       - jaxquad: api/jaxquad.md
@@ -101,6 +103,7 @@ nav:
       - jaxquad.flatness: api/flatness.md
       - jaxquad.sysid: api/sysid.md
       - jaxquad.sweep: api/sweep.md
+      - jaxquad.tuning: api/tuning.md
       - jaxquad.wind: api/wind.md
       - jaxquad.sensors: api/sensors.md
       - jaxquad.ground: api/ground.md

@@ -297,3 +297,15 @@ __all__ += [
 from jaxquad import sensors, wind  # noqa: E402
 
 __all__ += ["sensors", "wind"]
+
+
+def tune(study, config=None, out=None, **options):
+    """Tune a study's controller gains by gradient descent through Monte-Carlo batches
+    (`jaxquad.tuning.tune`; `config` a `jaxquad.tuning.TuneConfig`, default the defaults of
+    the [tune] table)."""
+    from jaxquad.tuning import tune as _tune
+
+    return _tune(study, config, out, **options)
+
+
+__all__ += ["tune"]

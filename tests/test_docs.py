@@ -35,6 +35,7 @@ NAMESPACES = [
     "flatness",
     "sysid",
     "sweep",
+    "tuning",
     "ground",
     "motor",
     "sizing",

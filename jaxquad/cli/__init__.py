@@ -67,6 +67,10 @@ def _build_parser() -> argparse.ArgumentParser:
     from jaxquad.cli.convert import add_convert_parser
 
     add_convert_parser(sub)
+
+    from jaxquad.cli.tune import add_tune_parser
+
+    add_tune_parser(sub)
     return parser
 
 

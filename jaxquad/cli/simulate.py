@@ -245,7 +245,16 @@ def _wind(args: argparse.Namespace, dtype):
 
 # --------------------------------------------------------------------------- closed loop
 
-_CLOSED_LOOP_OPTIONS = ("trajectory", "radius", "height", "center", "start", "end", "rate")
+_CLOSED_LOOP_OPTIONS = (
+    "trajectory",
+    "radius",
+    "height",
+    "center",
+    "start",
+    "end",
+    "rate",
+    "gains",
+)
 
 
 def _add_closed_loop_options(sim: argparse.ArgumentParser) -> None:
@@ -283,6 +292,13 @@ def _add_closed_loop_options(sim: argparse.ArgumentParser) -> None:
         type=number("positive"),
         help="discrete controller rate, sample and hold (default: at every integrator "
         "stage); 1/rate must be a whole number of --dt",
+    )
+    group.add_argument(
+        "--gains",
+        metavar="FILE",
+        type=Path,
+        help="the controller's gains from a TOML file's [controller] gains = {...} (as "
+        "jaxquad tune writes them; default: gains from the vehicle)",
     )
 
 
@@ -324,6 +340,12 @@ def _closed_loop(args: argparse.Namespace, params):
         policy = make_controller(args.controller, params, reference)
     except ValueError as exc:
         raise UserError(f"--controller {args.controller}: {exc}") from None
+    if args.gains is not None:
+        from jaxquad.sweep.recorder import set_gains
+        from jaxquad.sweep.study import read_gains_file
+
+        gains = read_gains_file(args.gains, args.controller)
+        policy = set_gains(policy, gains, dtype)
     if args.rate is not None:
         ratio = 1.0 / (args.rate * args.dt)
         if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-6 * ratio:

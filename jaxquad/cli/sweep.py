@@ -47,6 +47,13 @@ def add_sweep_parser(sub) -> None:
     sweep.add_argument("--seed", metavar="K", type=integer(0), help="random seed (default 0)")
     sweep.add_argument("--controller", choices=CONTROLLERS, help="controller (default se3)")
     sweep.add_argument("--x64", action="store_true", help="compute in float64")
+    sweep.add_argument(
+        "--gains",
+        metavar="FILE",
+        type=Path,
+        help="the controller's gains from a TOML file's [controller] gains = {...} (as "
+        "jaxquad tune writes them), replacing the study's",
+    )
     sweep.add_argument("--out", metavar="DIR", type=Path, required=True, help="output folder")
     sweep.add_argument(
         "--chunk",
@@ -138,6 +145,13 @@ def _study(args: argparse.Namespace):
         changes["vehicle"] = {"params": str(args.params.resolve())}
     if args.x64:
         changes["precision"] = "float64"
+    if args.gains is not None:
+        from jaxquad.sweep.study import read_gains_file
+
+        controller = changes.get("controller", study.controller)
+        changes["gains"] = read_gains_file(args.gains, controller)
+    elif "controller" in changes and changes["controller"] != study.controller:
+        changes["gains"] = {}  # the study's gains are another controller's
     if "duration" in changes and study.hold >= changes["duration"]:
         raise UserError(
             f"--duration {changes['duration']:g}: must exceed the study's hold time "

@@ -37,7 +37,7 @@ from jaxquad.control.hold import HoldMemory, SampleAndHold, sample_and_hold
 from jaxquad.control.lqr import LQRHover, error_state, linearize, lqr, make_lqr_hover
 from jaxquad.control.mixer import Mixer, allocate, make_mixer
 from jaxquad.control.pd import PDHover, make_pd_hover
-from jaxquad.control.registry import CONTROLLERS, make_controller
+from jaxquad.control.registry import CONTROLLERS, GAINS, gains_of, make_controller, with_gains
 from jaxquad.control.tracking import SE3, Cascaded, make_cascaded, make_se3
 
 __all__ = [
@@ -56,6 +56,9 @@ __all__ = [
     "make_lqr_hover",
     "make_controller",
     "CONTROLLERS",
+    "GAINS",
+    "with_gains",
+    "gains_of",
     "sample_and_hold",
     "error_state",
     "linearize",

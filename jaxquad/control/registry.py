@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -32,6 +33,43 @@ CONTROLLERS: dict[str, Callable[[Params, Any], Policy]] = {
     "se3": make_se3,
     "lqr": _lqr_at,
 }
+
+
+#: The gains of each controller by name and their shapes (what `with_gains`, a study's
+#: ``[controller] gains`` and `jaxquad tune` set). LQR's gain follows from its weights.
+GAINS: dict[str, dict[str, tuple[int, ...]]] = {
+    "pd": {"kp_z": (), "kd_z": (), "kp_att": (3,), "kd_att": (3,)},
+    "cascaded": {"kx": (3,), "kv": (3,), "ki": (3,), "kp_att": (3,), "kd_att": (3,)},
+    "se3": {"kx": (3,), "kv": (3,), "ki": (3,), "kR": (3,), "kOmega": (3,)},
+    "lqr": {},
+}
+
+_CLASSES = {"pd": "PDHover", "cascaded": "Cascaded", "se3": "SE3", "lqr": "LQRHover"}
+
+
+def with_gains(policy: Any, gains: dict[str, Any]) -> Any:
+    """`policy` with gains replaced: the first controller found through the ``policy`` fields
+    of its wrappers (sample and hold, measurements, recorders) gets ``replace(**gains)``,
+    each value broadcast to the gain's shape. Works on any pytree of the same structure (an
+    axes tree for `batch_rollout`'s ``policy_axes``, say)."""
+    if type(policy).__name__ in _CLASSES.values():
+        name = next(k for k, v in _CLASSES.items() if v == type(policy).__name__)
+        shapes = GAINS[name]
+        unknown = [k for k in gains if k not in shapes]
+        if unknown:
+            raise ValueError(f"{name} has no gain {unknown[0]!r} (its gains: {', '.join(shapes)})")
+        return dataclasses.replace(policy, **gains)
+    if not hasattr(policy, "policy"):
+        raise ValueError(f"no controller in {type(policy).__name__}")
+    return dataclasses.replace(policy, policy=with_gains(policy.policy, gains))
+
+
+def gains_of(policy: Any) -> dict[str, np.ndarray]:
+    """The gains of the controller inside `policy` (see `with_gains`), as NumPy arrays."""
+    while type(policy).__name__ not in _CLASSES.values():
+        policy = policy.policy
+    name = next(k for k, v in _CLASSES.items() if v == type(policy).__name__)
+    return {k: np.asarray(getattr(policy, k)) for k in GAINS[name]}
 
 
 def make_controller(name: str, params: Params, reference: Any = None) -> Policy:

@@ -15,7 +15,7 @@ import numpy as np
 
 from jaxquad import sensors
 from jaxquad._pytree import pytree_dataclass
-from jaxquad.control import make_controller, sample_and_hold
+from jaxquad.control import make_controller, sample_and_hold, with_gains
 from jaxquad.integrate import batch_rollout, is_finite
 from jaxquad.multirotor.dynamics import hover_state
 from jaxquad.multirotor.params import (
@@ -163,9 +163,12 @@ def reference_trajectory(study: Study, dtype: Any = None) -> Any:
     return traj.hover((0.0, 0.0, 0.0), study.duration, dtype=dtype)
 
 
-def _controller(study: Study, nominal: Params) -> Recorder:
+def _controller(study: Study, nominal: Params, gains: dict[str, Any] | None = None) -> Recorder:
+    """The study's controller (its [controller] gains, then `gains`, over the defaults)
+    flown by a `Recorder`."""
     reference = reference_trajectory(study, nominal.mass.dtype)
     policy = make_controller(study.controller, nominal, reference)
+    policy = set_gains(policy, study.gains | (gains or {}), nominal.mass.dtype)
     if study.controller_rate:
         policy = sample_and_hold(policy, study.controller_rate, nominal.mass.dtype)
     dtype = nominal.mass.dtype
@@ -189,6 +192,43 @@ def _controller(study: Study, nominal: Params) -> Recorder:
     )
 
 
+def set_gains(policy: Policy, gains: dict[str, Any], dtype: Any) -> Policy:
+    """`with_gains` with each value (a number, a list or an array, traced or not) shaped as
+    the gain: one value for every axis, or one per axis."""
+    if not gains:
+        return policy
+    from jaxquad.control import GAINS
+    from jaxquad.control.registry import _CLASSES
+
+    inner = policy
+    while type(inner).__name__ not in _CLASSES.values():
+        inner = inner.policy
+    name = next(k for k, v in _CLASSES.items() if v == type(inner).__name__)
+    values = {}
+    for key, value in gains.items():
+        value = jnp.asarray(value, dtype)
+        shape = GAINS[name].get(key, ())
+        values[key] = jnp.broadcast_to(value.reshape(()) if value.size == 1 else value, shape)
+    return with_gains(policy, values)
+
+
+def block_vehicles(study: Study, nominal: Params, recorder: Recorder, inputs: dict[str, Array]):
+    """(params, state0, recorder) of a block of drawn vehicles (`input_leaves`, leading axis):
+    each vehicle's parameters and start, and the recorder with each vehicle's sensor key."""
+    dtype = nominal.mass.dtype
+    params = nominal.replace(**{k: inputs[k] for k in _VEHICLE_LEAVES})
+    flown = recorder
+    if study.sensors:  # one key per vehicle: the per-vehicle leaf of the policy
+        measured = dataclasses.replace(recorder.policy, key=inputs["sensor_key"])
+        flown = dataclasses.replace(recorder, policy=measured)
+    state0 = hover_state(params)
+    state0 = state0.replace(
+        rotor_speed=saturate(params, state0.rotor_speed),  # a vehicle too weak to hover
+        **{k: inputs[k].astype(dtype) for k in _STATE_LEAVES},
+    )
+    return params, state0, flown
+
+
 def _flight(study: Study) -> Callable[[dict[str, Array]], dict[str, Array]]:
     """The per-device function: a block of vehicles (leading axis) -> raw statistics."""
     nominal = nominal_vehicle(study)
@@ -197,16 +237,7 @@ def _flight(study: Study) -> Callable[[dict[str, Array]], dict[str, Array]]:
     dtype = nominal.mass.dtype
 
     def flight(inputs: dict[str, Array]) -> dict[str, Array]:
-        params = nominal.replace(**{k: inputs[k] for k in _VEHICLE_LEAVES})
-        flown = recorder
-        if study.sensors:  # one key per vehicle: the per-vehicle leaf of the policy
-            measured = dataclasses.replace(recorder.policy, key=inputs["sensor_key"])
-            flown = dataclasses.replace(recorder, policy=measured)
-        state0 = hover_state(params)
-        state0 = state0.replace(
-            rotor_speed=saturate(params, state0.rotor_speed),  # a vehicle too weak to hover
-            **{k: inputs[k].astype(dtype) for k in _STATE_LEAVES},
-        )
+        params, state0, flown = block_vehicles(study, nominal, recorder, inputs)
         states, memory = batch_rollout(
             params,
             state0,

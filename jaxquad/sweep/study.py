@@ -54,10 +54,10 @@ _FAN = (1, 5, 25, 50, 75, 95, 99)  # percentile bands of the altitude fan chart
 class Study:
     """A Monte-Carlo study (`load_study` reads it from TOML: n, seed, duration, dt, integrator
     and precision at the top; the tables [vehicle]; [controller] name = controller, rate =
-    controller_rate; [spread] distribution and the spreads; [initial] tilt, yaw, rate,
-    velocity; [criteria] settle_position, settle_tilt, hold, diverge; [output] trace_rate;
-    [wind] mean, speed_spread, direction, turbulence, gust; [sensors] the noise the
-    controller flies on).
+    controller_rate, gains = gains; [spread] distribution and the spreads; [initial] tilt,
+    yaw, rate, velocity; [criteria] settle_position, settle_tilt, hold, diverge; [output]
+    trace_rate; [wind] mean, speed_spread, direction, turbulence, gust; [sensors] the noise
+    the controller flies on; [tune] is read by `jaxquad tune`).
 
     Attributes:
       n: number of vehicles.  seed: random seed (non-negative integer).
@@ -68,6 +68,9 @@ class Study:
       controller: name ("pd", "cascaded", "se3", "lqr"), built for the nominal vehicle.
       controller_rate: Hz, the controller runs sample-and-hold at this rate; 0: evaluated at
         every integrator stage.
+      gains: {} (the controller's default gains for the nominal vehicle), or some of its
+        gains (`jaxquad.control.GAINS`: name -> values, one per axis or a single one for all
+        axes), as `jaxquad tune` writes them ([controller] gains = {kx = [..], ...}).
       distribution: "normal" (clipped at 3 sigma) or "uniform".
       spread: relative standard deviation (normal) or half-width (uniform) of each of
         `SWEPT`: value = nominal (1 + spread z). Inertia: each principal moment gets its own
@@ -106,6 +109,7 @@ class Study:
     vehicle: Mapping[str, Any] = dataclasses.field(default_factory=lambda: {"preset": "crazyflie"})
     controller: str = "se3"
     controller_rate: float = 1000.0
+    gains: Mapping[str, tuple[float, ...]] = dataclasses.field(default_factory=dict)
     distribution: str = "normal"
     spread: Mapping[str, float] = dataclasses.field(
         default_factory=lambda: {
@@ -175,7 +179,7 @@ _SECTIONS = {
     "spread": ("distribution",) + SWEPT,
     "initial": ("tilt", "yaw", "rate", "velocity"),
     "criteria": ("settle_position", "settle_tilt", "hold", "diverge"),
-    "controller": ("name", "rate"),
+    "controller": ("name", "rate", "gains"),
     "reference": ("trajectory", "radius"),
     "output": ("trace_rate",),
     "wind": ("mean", "speed_spread", "direction", "turbulence", "gust"),
@@ -255,6 +259,29 @@ def study_to_dict(study: Study) -> dict[str, Any]:
     out["wind_mean"] = list(study.wind_mean)
     out["gust"] = list(study.gust)
     out["sensors"] = dict(study.sensors)
+    out["gains"] = {k: list(v) for k, v in study.gains.items()}
+    return out
+
+
+def _gains(value: Any, controller: str, source: str | None) -> dict[str, tuple[float, ...]]:
+    """[controller] gains: known gains of the controller, each one value or one per axis,
+    finite and non-negative."""
+    from jaxquad.control import GAINS
+
+    if not isinstance(value, Mapping):
+        raise UserError(f"{_at(source, 'controller.gains')}: expected a table of gains")
+    known = GAINS[controller]
+    out = {}
+    for name, item in value.items():
+        key = f"controller.gains.{name}"
+        if name not in known:
+            what = f"known: {', '.join(known)}" if known else "it has no gains to set"
+            raise UserError(f"{_at(source, key)}: not a gain of {controller} ({what})")
+        size = int(np.prod(known[name], dtype=int))
+        items = _vector(item if isinstance(item, (list, tuple)) else [item], key, source, (1, size))
+        if any(v < 0 for v in items):
+            raise UserError(f"{_at(source, key)}: gains must be non-negative, got {item!r}")
+        out[name] = items * (size // len(items)) if len(items) == 1 else items
     return out
 
 
@@ -283,6 +310,7 @@ def study_from_dict(values: Mapping[str, Any], source: str | None = None) -> Stu
     precision = _choice(get["precision"], "precision", source, ("float32", "float64"))
     controller = _choice(get["controller"], "controller.name", source, tuple(CONTROLLERS))
     rate = _number(get["controller_rate"], "controller.rate", source)
+    gains = _gains(get["gains"], controller, source)
     distribution = _choice(
         get["distribution"], "spread.distribution", source, ("normal", "uniform")
     )
@@ -377,6 +405,7 @@ def study_from_dict(values: Mapping[str, Any], source: str | None = None) -> Stu
         vehicle=dict(vehicle),
         controller=controller,
         controller_rate=rate,
+        gains=gains,
         distribution=distribution,
         spread=spread,
         tilt=tilt,
@@ -417,6 +446,8 @@ def _flatten_toml(values: Mapping[str, Any], source: str) -> dict[str, Any]:
                 raise UserError(f"{_at(source, key)}: expected a table")
             # A [sensors] table, even an empty one, flies the controller on measurements.
             flat["sensors"] = SENSOR_KEYS | dict(value)
+        elif key == "tune":
+            continue  # read and validated by `jaxquad tune`
         elif key in _SECTIONS:
             if not isinstance(value, Mapping):
                 raise UserError(f"{_at(source, key)}: expected a table")
@@ -429,13 +460,13 @@ def _flatten_toml(values: Mapping[str, Any], source: str) -> dict[str, Any]:
                 if key == "spread" and sub != "distribution":
                     flat.setdefault("spread", {})[sub] = item
                 elif key == "controller":
-                    flat["controller" if sub == "name" else "controller_rate"] = item
+                    flat[{"name": "controller", "rate": "controller_rate"}.get(sub, sub)] = item
                 elif key == "wind":
                     flat[_WIND_FIELDS[sub]] = item
                 else:
                     flat[sub] = item
         else:
-            known = ", ".join(_TOP + ("vehicle",) + tuple(_SECTIONS) + ("sensors",))
+            known = ", ".join(_TOP + ("vehicle",) + tuple(_SECTIONS) + ("sensors", "tune"))
             raise UserError(f"{_at(source, key)}: unknown key (known: {known})")
     return flat
 
@@ -455,6 +486,28 @@ def load_study(path: str | Path) -> Study:
     return study_from_dict(flat, source=str(path))
 
 
+def read_gains_file(path: str | Path, controller: str) -> dict[str, tuple[float, ...]]:
+    """The gains of a gains file (``--gains FILE``: a TOML file with a [controller] table
+    holding ``gains = {...}`` and optionally ``name``, as `jaxquad tune` writes it, or any
+    study file) for `controller`; errors name the file and key."""
+    path = Path(path)
+    text = read_text(path, "gains file")
+    try:
+        values = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise UserError(f"{path}: invalid TOML: {exc}") from None
+    table = values.get("controller")
+    if not isinstance(table, Mapping) or "gains" not in table:
+        raise UserError(f"{path}: no [controller] table with gains = {{...}}")
+    name = table.get("name", controller)
+    if name != controller:
+        raise UserError(
+            f"{path}: key 'controller.name': gains of {name!r}, but the controller is "
+            f"{controller!r}"
+        )
+    return _gains(table["gains"], controller, str(path))
+
+
 def study_to_toml(study: Study) -> str:
     """The study as a TOML file that `load_study` reads back to an equal study.
 
@@ -469,6 +522,9 @@ def study_to_toml(study: Study) -> str:
     lines += ["", "[vehicle]"] + [f"{k} = {toml_value(v)}" for k, v in vehicle.items()]
     lines += ["", "[controller]", f"name = {toml_value(study.controller)}"]
     lines += [f"rate = {toml_value(study.controller_rate)}"]
+    if study.gains:  # default gains: no key
+        items = ", ".join(f"{k} = {toml_value(list(v))}" for k, v in study.gains.items())
+        lines += [f"gains = {{ {items} }}"]
     lines += ["", "[spread]", f"distribution = {toml_value(study.distribution)}"]
     lines += [f"{k} = {toml_value(study.spread[k])}" for k in SWEPT]
     for section in ("initial", "criteria", "reference", "output"):

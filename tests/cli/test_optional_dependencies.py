@@ -59,3 +59,18 @@ def test_convert_without_pyulog_is_refused_first(tmp_path, monkeypatch):
     assert rc == 2 and stdout == "" and len(err.strip().splitlines()) == 1
     assert "jaxquad[ulog]" in err
     assert not (tmp_path / "f.csv").exists()
+
+
+def test_tune_with_the_cma_baseline_without_cma_is_refused_first(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "cma", None)
+    out = tmp_path / "tuned"
+    rc, stdout, err = run(["tune", "--out", out, "--baseline", "cma", "--quiet"])
+    assert rc == 2 and stdout == "" and len(err.strip().splitlines()) == 1, err
+    assert "jaxquad[tune]" in err
+    assert not (out / "history.csv").exists()  # nothing flown
+
+
+def test_tune_without_matplotlib_is_refused_first(tmp_path, no_matplotlib):
+    rc, _, err = run(["tune", "--out", tmp_path / "tuned", "--quiet"])
+    assert rc == 2 and len(err.strip().splitlines()) == 1, err
+    assert "jaxquad[plot]" in err and "--no-plots" in err

@@ -1,0 +1,197 @@
+"""`jaxquad tune`: the objective's gradient against finite differences, a tuning run end to end
+(the objective falls, the held-out evaluation, the gains file read back by `sweep` and
+`simulate`), and the refusals of bad [tune] tables in one line."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import run
+
+from jaxquad.errors import UserError
+from jaxquad.sweep import default_study, sample_vehicles
+from jaxquad.tuning import tune_config
+from jaxquad.tuning.objective import coordinates, input_arrays, make_objective, start_gains
+
+SMALL = """
+n = 48
+seed = 3
+duration = 1.2
+dt = 0.002
+
+[vehicle]
+preset = "crazyflie"
+
+[controller]
+name = "se3"
+rate = 500.0
+
+[initial]
+tilt = 25.0
+rate = 1.0
+velocity = 0.3
+
+[criteria]
+hold = 0.2
+
+[output]
+trace_rate = 0.0
+
+[tune]
+batch = 16
+iterations = 5
+duration = 0.6
+learning_rate = 0.1
+population = 4
+"""
+
+
+def test_the_objective_gradient_matches_finite_differences():
+    """float64, 6 vehicles, 0.2 s under SE(3) held at 500 Hz: the reverse-mode gradient of the
+    mean cost with respect to every log-gain equals central differences (rtol 1e-5)."""
+    study = default_study().replace(
+        n=6,
+        seed=2,
+        duration=0.4,
+        dt=0.002,
+        hold=0.1,
+        controller_rate=500.0,
+        precision="float64",
+    )
+    config = tune_config({"envelope": 0.05}, "se3")  # the softened branch is exercised too
+    coords = coordinates(study, config)
+    objective = make_objective(study, config, steps=100)
+    inputs = input_arrays(study, sample_vehicles(study))
+    theta = jnp.asarray(coords.theta(start_gains(study)))
+    f = jax.jit(lambda th: objective(th, inputs)[0])
+    grad = np.asarray(jax.jit(jax.grad(lambda th: objective(th, inputs)[0]))(theta))
+    h = 1e-5
+    eye = np.eye(coords.size)
+    fd = np.array([(f(theta + h * e) - f(theta - h * e)) / (2 * h) for e in eye])
+    assert np.all(np.abs(grad) > 0)  # every gain acts on the cost
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-9 * np.max(np.abs(fd)))
+
+
+def test_a_tuning_run_end_to_end(tmp_path):
+    """A small study tuned by Adam with a random-search baseline: the objective on the
+    tuning batch falls, the baseline flies as many candidates as there are iterations, the
+    outputs are written, and the tuned gains file, read back by `jaxquad sweep --gains`, gives
+    the held-out 'after' summary exactly; `simulate --gains` flies them."""
+    config = tmp_path / "study.toml"
+    config.write_text(SMALL)
+    out = tmp_path / "tuned"
+    rc, stdout, err = run(["tune", "--config", config, "--out", out, "--baseline", "random"])
+    assert rc == 0, err
+    assert "mean settle time" in stdout and "random" in stdout
+    for name in ("gains.toml", "study.toml", "summary.json", "history.csv", "loss.png"):
+        assert (out / name).stat().st_size > 0, name
+    assert (out / "histograms.png").stat().st_size > 10_000
+    summary = json.loads((out / "summary.json").read_text())
+    gradient = [h["objective"] for h in summary["history"] if h["method"] == "gradient"]
+    assert len(gradient) == 5 and gradient[-1] < 0.95 * gradient[0], gradient
+    assert summary["baseline"]["flights"] == 5  # generations of four and one candidates
+    assert summary["baseline"]["vehicle_steps"] == summary["vehicle_steps"]
+    assert summary["eval_seed"] == 3 and summary["config"]["seed"] == 4  # held out
+    assert summary["after"]["objective"] < summary["before"]["objective"]
+    rows = (out / "history.csv").read_text().splitlines()
+    assert rows[0].startswith("method,iteration,vehicle_steps,objective,kx[0]")
+    assert len(rows) == 1 + 5 + 5
+
+    sweep = tmp_path / "sweep"
+    argv = ["sweep", "--config", config, "--gains", out / "gains.toml", "--out", sweep]
+    rc, _, err = run(argv + ["--no-plots", "--quiet"])
+    assert rc == 0, err
+    swept = json.loads((sweep / "summary.json").read_text())
+    assert swept["recovered"] == summary["after"]["summary"]["recovered"]
+    assert swept["metrics"] == summary["after"]["summary"]["metrics"]
+    # The tuned study file flies the same.
+    rc, _, err = run(["sweep", "--config", out / "study.toml", "--out", tmp_path / "s2"])
+    assert rc == 0, err
+    again = json.loads((tmp_path / "s2" / "summary.json").read_text())
+    assert again["metrics"] == swept["metrics"]
+
+    traj = tmp_path / "flight.csv"
+    argv = ["simulate", "--preset", "crazyflie", "--controller", "se3", "--rate", "500"]
+    argv += ["--gains", out / "gains.toml", "--duration", "0.5", "--dt", "0.002", "--out", traj]
+    rc, _, err = run(argv)
+    assert rc == 0, err
+    argv[argv.index("--gains") + 1] = config  # a study without gains
+    rc, _, err = run(argv)
+    assert rc == 2 and "no [controller] table with gains" in err, err
+
+
+@pytest.mark.parametrize(
+    "table, expected",
+    [
+        ("parameters = ['kx', 'kq']", "key 'tune.parameters': 'kq' is not a gain of se3"),
+        ("bounds = { kx = [20.0, 30.0] }", "key 'tune.bounds.kx': [20, 30] excludes the start"),
+        ("batch = 0", "key 'tune.batch': must be positive"),
+        ("iterations = 0", "key 'tune.iterations': must be positive"),
+        ("weights = { tilt = -1.0 }", "key 'tune.weights.tilt': must be non-negative"),
+        ("weights = { position = nan }", "key 'tune.weights.position': must be non-negative"),
+        ("weights = { speed = 1.0 }", "key 'tune.weights.speed': unknown weight"),
+        ("iteration = 3", "key 'tune.iteration': unknown key"),
+        ("optimizer = 'sgd'", "key 'tune.optimizer': expected one of adam, lbfgs"),
+        ("optimizer = 'lbfgs'\nstochastic = true", "lbfgs needs a fixed batch"),
+        ("duration = 0.601", "not a whole number of steps"),
+    ],
+)
+def test_bad_tune_tables_are_refused_in_one_line(tmp_path, table, expected):
+    config = tmp_path / "study.toml"
+    config.write_text(SMALL.split("[tune]")[0] + "[tune]\n" + table + "\n")
+    rc, _, err = run(["tune", "--config", config, "--out", tmp_path / "out", "--quiet"])
+    assert rc == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert expected in lines[0] and str(config) in lines[0], lines[0]
+    assert not (tmp_path / "out" / "summary.json").exists()
+
+
+def test_a_study_gains_table_is_validated(tmp_path):
+    config = tmp_path / "study.toml"
+    text = SMALL.replace("rate = 500.0\n", "rate = 500.0\ngains = { kq = 1.0 }\n", 1)
+    config.write_text(text)
+    rc, _, err = run(["sweep", "--config", config, "--out", tmp_path / "out", "--quiet"])
+    assert rc == 2 and "key 'controller.gains.kq': not a gain of se3" in err, err
+    text = SMALL.replace('name = "se3"', 'name = "lqr"')
+    config.write_text(text)
+    rc, _, err = run(["tune", "--config", config, "--out", tmp_path / "out", "--quiet"])
+    assert rc == 2 and "lqr has no gains to tune" in err, err
+
+
+def test_a_non_finite_objective_stops_the_run_and_keeps_the_best_gains(tmp_path, monkeypatch):
+    """An objective that turns NaN once kx has moved (as a flight blown up by its gains
+    would): the run stops at iteration 2 with a message naming it, and gains.toml holds the
+    best gains before it."""
+    from jaxquad import tuning
+    from jaxquad.sweep import load_study
+    from jaxquad.tuning import run as tune_run
+
+    config = tmp_path / "study.toml"
+    config.write_text(SMALL)
+    study = load_study(config)
+    kx0 = math.log(float(start_gains(study)["kx"][0]))
+    real = tune_run.make_objective
+
+    def blowing_up(*args, **kwargs):
+        objective = real(*args, **kwargs)
+
+        def f(theta, inputs):
+            value, parts = objective(theta, inputs)
+            return jnp.where(jnp.abs(theta[0] - kx0) > 0.05, jnp.nan, value), parts
+
+        return f
+
+    monkeypatch.setattr(tune_run, "make_objective", blowing_up)
+    cfg = tuning.tune_config(tuning.read_tune_table(config), "se3", str(config))
+    out = tmp_path / "out"
+    with pytest.raises(UserError, match="iteration 2: the objective or its gradient is not finite"):
+        tuning.tune(study, cfg, out, plots=False)
+    text = (out / "gains.toml").read_text()
+    assert "[controller]" in text and "best gains before iteration 2" in text
+    assert float(text.split("kx = [")[1].split(",")[0]) == pytest.approx(math.exp(kx0), 1e-6)
