@@ -125,6 +125,24 @@ def test_a_tuning_run_end_to_end(tmp_path):
     assert rc == 2 and "no [controller] table with gains" in err, err
 
 
+def test_lbfgs_lowers_the_objective_on_a_fixed_batch():
+    """optimizer = "lbfgs" (optax's L-BFGS directions, a fixed step) on the small study, from
+    Python without an output folder: the objective on the batch falls and the held-out one
+    too."""
+    import tomllib
+
+    from jaxquad import tune
+    from jaxquad.sweep.study import _flatten_toml, study_from_dict
+
+    values = tomllib.loads(SMALL)
+    study = study_from_dict(_flatten_toml(values, "small.toml"), "small.toml")
+    config = tune_config(values["tune"] | {"optimizer": "lbfgs"}, "se3")
+    result = tune(study, config)
+    values = [h["objective"] for h in result.history]
+    assert len(values) == 5 and min(values[1:]) < 0.95 * values[0], values
+    assert result.after["objective"] < result.before["objective"]
+
+
 @pytest.mark.parametrize(
     "table, expected",
     [
@@ -149,7 +167,7 @@ def test_bad_tune_tables_are_refused_in_one_line(tmp_path, table, expected):
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in err, err
     assert expected in lines[0] and str(config) in lines[0], lines[0]
-    assert not (tmp_path / "out" / "summary.json").exists()
+    assert not (tmp_path / "out").exists()  # refused before anything is written
 
 
 def test_a_study_gains_table_is_validated(tmp_path):
@@ -165,17 +183,17 @@ def test_a_study_gains_table_is_validated(tmp_path):
 
 
 def test_a_non_finite_objective_stops_the_run_and_keeps_the_best_gains(tmp_path, monkeypatch):
-    """An objective that turns NaN once kx has moved (as a flight blown up by its gains
-    would): the run stops at iteration 2 with a message naming it, and gains.toml holds the
-    best gains before it."""
+    """An objective that turns NaN once kp_z has moved (as a flight blown up by its gains
+    would; PD hover, a quick compile): the run stops at iteration 2 with a message naming it,
+    and gains.toml holds the best gains before it."""
     from jaxquad import tuning
     from jaxquad.sweep import load_study
     from jaxquad.tuning import run as tune_run
 
     config = tmp_path / "study.toml"
-    config.write_text(SMALL)
+    config.write_text(SMALL.replace('name = "se3"', 'name = "pd"'))
     study = load_study(config)
-    kx0 = math.log(float(start_gains(study)["kx"][0]))
+    kx0 = math.log(float(start_gains(study)["kp_z"]))
     real = tune_run.make_objective
 
     def blowing_up(*args, **kwargs):
@@ -188,10 +206,10 @@ def test_a_non_finite_objective_stops_the_run_and_keeps_the_best_gains(tmp_path,
         return f
 
     monkeypatch.setattr(tune_run, "make_objective", blowing_up)
-    cfg = tuning.tune_config(tuning.read_tune_table(config), "se3", str(config))
+    cfg = tuning.tune_config(tuning.read_tune_table(config), "pd", str(config))
     out = tmp_path / "out"
     with pytest.raises(UserError, match="iteration 2: the objective or its gradient is not finite"):
         tuning.tune(study, cfg, out, plots=False)
     text = (out / "gains.toml").read_text()
     assert "[controller]" in text and "best gains before iteration 2" in text
-    assert float(text.split("kx = [")[1].split(",")[0]) == pytest.approx(math.exp(kx0), 1e-6)
+    assert float(text.split("kp_z = [")[1].split("]")[0]) == pytest.approx(math.exp(kx0), 1e-6)

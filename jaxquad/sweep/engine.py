@@ -12,7 +12,7 @@ import numpy as np
 
 from jaxquad.errors import UserError
 from jaxquad.integrate import COMPILER_OPTIONS
-from jaxquad.sweep.recorder import _flight, input_leaves
+from jaxquad.sweep.recorder import _flight, input_leaves, study_gains
 from jaxquad.sweep.sampling import sample_vehicles
 from jaxquad.sweep.study import _MAX_BLOCK, Study, _dtype, _fingerprint
 
@@ -63,22 +63,36 @@ class _Engine:
             blocks.append(block)
         return blocks
 
-    def compile(self, sample: dict[str, np.ndarray]) -> None:
+    def _gains(self, gains: dict[str, np.ndarray]) -> list[dict[str, Any]]:
+        dtype = _dtype(self.study)
+        return [
+            {k: jax.device_put(np.asarray(v, dtype), s) for k, v in gains.items()}
+            for s in self.shardings
+        ]
+
+    def compile(self, sample: dict[str, np.ndarray], gains: dict[str, np.ndarray]) -> None:
         """Compile the flight for every device (in parallel threads), apart from the runs."""
         from concurrent.futures import ThreadPoolExecutor
 
         blocks = self._inputs(sample, 0, min(self.per_call, len(sample["index"])))
+        args = list(zip(blocks, self._gains(gains), strict=True))
         start = time.perf_counter()
         with ThreadPoolExecutor(len(blocks)) as pool:
-            self.compiled = list(pool.map(lambda b: self.fn.lower(b).compile(), blocks))
+            self.compiled = list(pool.map(lambda a: self.fn.lower(*a).compile(), args))
         self.compile_s = time.perf_counter() - start
 
-    def __call__(self, sample: dict[str, np.ndarray], lo: int, hi: int) -> dict[str, np.ndarray]:
-        """Raw statistics of vehicles [lo, hi) of `sample` (at most `per_call` of them)."""
+    def __call__(
+        self, sample: dict[str, np.ndarray], lo: int, hi: int, gains: dict[str, np.ndarray]
+    ) -> dict[str, np.ndarray]:
+        """Raw statistics of vehicles [lo, hi) of `sample` (at most `per_call` of them) flown
+        with the controller's `gains` (`study_gains`)."""
         if self.compiled is None:
-            self.compile(sample)
+            self.compile(sample, gains)
         blocks = self._inputs(sample, lo, hi)
-        outs = [fn(block) for fn, block in zip(self.compiled, blocks, strict=True)]
+        outs = [
+            fn(block, g)
+            for fn, block, g in zip(self.compiled, blocks, self._gains(gains), strict=True)
+        ]
         host = [{k: np.asarray(v) for k, v in out.items()} for out in outs]
         return {k: np.concatenate([h[k] for h in host])[: hi - lo] for k in host[0]}
 
@@ -89,8 +103,22 @@ _ENGINES: dict[tuple[str, tuple[int, ...]], _Engine] = {}
 def _engine(study: Study, devices: list[Any] | None) -> _Engine:
     """The compiled flight for a study on some devices, compiled once per process."""
     devices = list(jax.local_devices() if devices is None else devices)
-    # The program depends on the study's physics and block size, not on n or the seed.
-    physics = _fingerprint(dataclasses.replace(study, n=1, seed=0))
+    # The program depends on the study's physics and block size, not on n, the seed, the
+    # draws' spreads (the draws are its inputs) or the gains (inputs too).
+    physics = _fingerprint(
+        dataclasses.replace(
+            study,
+            n=1,
+            seed=0,
+            gains={},
+            distribution="normal",
+            spread=dict.fromkeys(study.spread, 0.0),
+            tilt=0.0,
+            yaw=0.0,
+            rate=0.0,
+            velocity=0.0,
+        )
+    )
     key = (physics, _block_size(study.n), tuple(d.id for d in devices))
     if key not in _ENGINES:
         _ENGINES.clear()  # keep one study's programs at a time
@@ -160,8 +188,9 @@ def simulate_vehicles(
     stop = study.n if stop is None else stop
     engine = _engine(study, devices)
     sample = sample_vehicles(study, start, stop)
+    gains = study_gains(study)
     raws = [
-        engine(sample, lo, min(lo + engine.per_call, stop - start))
+        engine(sample, lo, min(lo + engine.per_call, stop - start), gains)
         for lo in range(0, stop - start, engine.per_call)
     ]
     raw = {k: np.concatenate([r[k] for r in raws]) for k in raws[0]}

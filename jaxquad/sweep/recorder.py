@@ -229,15 +229,26 @@ def block_vehicles(study: Study, nominal: Params, recorder: Recorder, inputs: di
     return params, state0, flown
 
 
-def _flight(study: Study) -> Callable[[dict[str, Array]], dict[str, Array]]:
-    """The per-device function: a block of vehicles (leading axis) -> raw statistics."""
+def study_gains(study: Study) -> dict[str, np.ndarray]:
+    """Every gain of the study's controller as it flies (its [controller] gains over the
+    defaults for the nominal vehicle), in the study's precision: the sweep's program takes
+    them as inputs, so that studies differing in their gains share one compiled flight."""
+    from jaxquad.control import gains_of
+
+    return gains_of(_controller(study, nominal_vehicle(study)))
+
+
+def _flight(study: Study) -> Callable[..., dict[str, Array]]:
+    """The per-device function: a block of vehicles (leading axis) and the controller's gains
+    (`study_gains`) -> raw statistics."""
     nominal = nominal_vehicle(study)
-    recorder = _controller(study, nominal)
+    recorder = _controller(study.replace(gains={}), nominal)
     every = study.trace_every
     dtype = nominal.mass.dtype
 
-    def flight(inputs: dict[str, Array]) -> dict[str, Array]:
-        params, state0, flown = block_vehicles(study, nominal, recorder, inputs)
+    def flight(inputs: dict[str, Array], gains: dict[str, Array]) -> dict[str, Array]:
+        flown = with_gains(recorder, gains) if gains else recorder
+        params, state0, flown = block_vehicles(study, nominal, flown, inputs)
         states, memory = batch_rollout(
             params,
             state0,

@@ -19,6 +19,7 @@ from jaxquad.errors import UserError
 from jaxquad.io import _atomic_write
 from jaxquad.plots.sweep import plot_sweep
 from jaxquad.sweep.engine import _check_precision, _engine, _results, trace_times
+from jaxquad.sweep.recorder import study_gains
 from jaxquad.sweep.sampling import sample_vehicles
 from jaxquad.sweep.study import Study, _fingerprint, study_to_toml
 from jaxquad.sweep.summary import summarize
@@ -167,6 +168,7 @@ def run_sweep(
     todo = [c for c in mine if _read_chunk(_chunk_path(out, c[0]), fingerprint, c[1], c[2]) is None]
 
     engine = _engine(study, devices)
+    gains = study_gains(study)
     compile_before = engine.compile_s if engine.compiled is not None else 0.0
     bar = _Progress(sum(stop - start for _, start, stop in todo), progress, len(chunks))
     started = time.perf_counter()
@@ -177,7 +179,7 @@ def run_sweep(
             raws = []
             for lo in range(0, stop - start, engine.per_call):
                 hi = min(lo + engine.per_call, stop - start)
-                raws.append(engine(sample, lo, hi))
+                raws.append(engine(sample, lo, hi, gains))
                 bar.vehicles(hi - lo)
             raw = {key: np.concatenate([r[key] for r in raws]) for key in raws[0]}
             results = _results(study, sample, raw)

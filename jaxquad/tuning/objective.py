@@ -13,11 +13,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad._pytree import pytree_dataclass
-from jaxquad.control import GAINS, gains_of, with_gains
+from jaxquad.control import GAINS, with_gains
 from jaxquad.integrate import batch_rollout
 from jaxquad.multirotor.dynamics import hover_state
 from jaxquad.multirotor.policy import Policy
-from jaxquad.sweep.recorder import _controller, block_vehicles, study_wind
+from jaxquad.sweep.recorder import _controller, block_vehicles, study_gains, study_wind
 from jaxquad.sweep.study import Study, _dtype, nominal_vehicle
 from jaxquad.tuning.config import TuneConfig
 
@@ -120,8 +120,7 @@ def coordinates(study: Study, config: TuneConfig) -> Coordinates:
 def start_gains(study: Study) -> dict[str, np.ndarray]:
     """Every gain of the study's controller as it flies (its [controller] gains over the
     defaults for the nominal vehicle)."""
-    nominal = nominal_vehicle(study)
-    return {k: np.asarray(v, np.float64) for k, v in gains_of(_controller(study, nominal)).items()}
+    return {k: np.asarray(v, np.float64) for k, v in study_gains(study).items()}
 
 
 def _axes_with_gains(policy: Cost, names: tuple[str, ...]) -> Any:

@@ -9,6 +9,7 @@ import json
 import math
 import os
 import platform
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -196,12 +197,6 @@ def tune(
         from jaxquad.plots import require_matplotlib
 
         require_matplotlib("tune plots (or --no-plots)")
-    out = None if out is None else Path(out)
-    if out is not None:
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise UserError(f"--out {out}: cannot create ({exc.strerror or exc})") from None
     config = dataclasses.replace(
         config,
         seed=study.seed + 1 if config.seed is None else config.seed,
@@ -221,6 +216,12 @@ def tune(
     coords = coordinates(study, config)
     start = start_gains(study)
     bounds = check_bounds(config, start, study.source)
+    out = None if out is None else Path(out)
+    if out is not None:  # everything checked: now the folder
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UserError(f"--out {out}: cannot create ({exc.strerror or exc})") from None
     theta0 = coords.theta(start)
     low = np.concatenate([np.log(bounds[n][0]) for n in coords.names])
     high = np.concatenate([np.log(bounds[n][1]) for n in coords.names])
@@ -231,7 +232,6 @@ def tune(
     )
     batches = _Batches(study, config, config.iterations)
     vehicle_steps = config.batch * steps
-    bar = Progress(config.iterations, progress, terminal_only=False, desc="tune", unit="it")
     history: list[dict[str, Any]] = []
     labels = coords.labels()
     history_rows: list[list[Any]] = []
@@ -257,10 +257,17 @@ def tune(
 
     # 1. Gradient descent.
 
+    if progress:
+        print(
+            f"jaxquad tune: compiling the gradient of {config.batch} vehicles x {steps} steps",
+            file=sys.stderr,
+            flush=True,
+        )
     compile_start = time.perf_counter()
     compiled = value_and_grad.lower(jnp.asarray(theta0, dtype), batches(0)).compile()
     compile_s = time.perf_counter() - compile_start
     started = time.perf_counter()
+    bar = Progress(config.iterations, progress, terminal_only=False, desc="tune", unit="it")
     opt = _optimizer(config)
     theta = theta0.copy()
     state = opt.init(jnp.asarray(theta))
