@@ -11,6 +11,12 @@ os.environ.setdefault(
     "JAX_COMPILATION_CACHE_DIR", str(Path(__file__).parent.parent / ".pytest_cache" / "jax")
 )
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+# The tests check what the code computes, not how fast it runs (the benchmarks measure the
+# default path): LLVM's optimisation level 0 halves the compile time that dominates the suite.
+# Children started with `helpers.child_json` (the XLA-flag tests) start from a clean XLA_FLAGS.
+_OPT = "--xla_backend_optimization_level=0"
+if _OPT.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_OPT}".strip()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
