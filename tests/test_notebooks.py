@@ -7,6 +7,7 @@ Agg matplotlib backend. Any cell error fails the test.
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -17,10 +18,14 @@ nbclient = pytest.importorskip("nbclient")
 
 NOTEBOOK_DIR = Path(__file__).resolve().parent.parent / "notebooks"
 NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"))
+_OPT = "--xla_backend_optimization_level"  # set by conftest.py for the suite's own compiles
 
 
 def _execute(path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
-    # The kernel inherits this process's environment.
+    # The kernel inherits this process's environment, less the suite's compile flag: a
+    # notebook runs (and prints its timings) as a user's does.
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(_OPT)]
+    monkeypatch.setenv("XLA_FLAGS", " ".join(flags))
     monkeypatch.setenv("JAXQUAD_NOTEBOOK_SMALL", "1")
     monkeypatch.setenv("MPLBACKEND", "Agg")
     nb = nbformat.read(path, as_version=4)

@@ -120,7 +120,12 @@ def test_several_devices_and_two_processes_give_the_same_summary(tmp_path):
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
-            env=dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2"),
+            # The suite's compile flags kept (the reference ran under them), 2 devices added.
+            env=dict(
+                os.environ,
+                XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} "
+                "--xla_force_host_platform_device_count=2",
+            ),
         )
         for i in range(2)
     ]
