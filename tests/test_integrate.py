@@ -710,7 +710,9 @@ def test_batch_rollout_over_several_devices_matches_one_device():
     one device to rounding, open loop, closed loop on sensor noise of each vehicle's own key,
     in turbulence (each vehicle's field from its own key), and gradients to rounding; a batch
     that does not split evenly is refused with a message."""
-    out = child_json(_MESH_CHILD, env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    # Two devices, and the suite's compile flag (the child compares with itself).
+    flags = "--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0"
+    out = child_json(_MESH_CHILD, env={"XLA_FLAGS": flags})
     assert out["devices"] == 2
     assert out["mesh_sharded"] == 2 and out["eager_sharded"] == 2
     for key in ("mesh_gap", "eager_gap", "context_gap", "closed_gap", "wind_gap"):
