@@ -201,7 +201,9 @@ def test_a_non_finite_objective_stops_the_run_and_keeps_the_best_gains(tmp_path,
 
         def f(theta, inputs):
             value, parts = objective(theta, inputs)
-            return jnp.where(jnp.abs(theta[0] - kx0) > 0.05, jnp.nan, value), parts
+            moved = jnp.abs(theta[0] - kx0) > 0.05
+            parts = dict(parts, cost=jnp.where(moved, jnp.nan, parts["cost"]))
+            return jnp.where(moved, jnp.nan, value), parts
 
         return f
 
@@ -213,3 +215,31 @@ def test_a_non_finite_objective_stops_the_run_and_keeps_the_best_gains(tmp_path,
     text = (out / "gains.toml").read_text()
     assert "[controller]" in text and "best gains before iteration 2" in text
     assert float(text.split("kp_z = [")[1].split("]")[0]) == pytest.approx(math.exp(kx0), 1e-6)
+
+
+def test_a_batch_gradient_summed_over_blocks_is_the_whole_batchs():
+    """The batch's gradient is summed over blocks of at most GRADIENT_BLOCK vehicles (cheaper
+    per vehicle): 10 vehicles in blocks of 4 (the last padded with weightless copies) give the
+    mean cost and gradient of the 10 flown at once, to rounding (float64)."""
+    from jaxquad.tuning.run import BlockedGradient
+
+    study = default_study().replace(
+        n=10,
+        seed=5,
+        duration=0.4,
+        dt=0.002,
+        hold=0.1,
+        controller="pd",
+        controller_rate=500.0,
+        precision="float64",
+    )
+    config = tune_config({}, "pd")
+    objective = make_objective(study, config, steps=60)
+    inputs = input_arrays(study, sample_vehicles(study))
+    theta = jnp.asarray(coordinates(study, config).theta(start_gains(study)))
+    whole_value, whole_grad = jax.value_and_grad(lambda th: objective(th, inputs)[0])(theta)
+    blocked = BlockedGradient(objective, 10, 4)
+    assert (blocked.count, blocked.size) == (3, 4)
+    value, grad = blocked(theta, inputs)
+    assert value == pytest.approx(float(whole_value), rel=1e-12)
+    np.testing.assert_allclose(grad, whole_grad, rtol=1e-10, atol=1e-14)

@@ -35,6 +35,8 @@ from jaxquad.tuning.objective import (
     start_gains,
 )
 
+Array = jax.Array
+
 #: Metrics of the held-out evaluation compared before and after (sweep metrics, then the
 #: objective's parts).
 COMPARED = (
@@ -132,6 +134,53 @@ def _np_dtype(study: Study) -> Any:
     return np.float64 if study.precision == "float64" else np.float32
 
 
+#: Vehicles per reverse pass: the reverse pass of a larger block costs more per vehicle (its
+#: stored states leave the cache), so a batch's gradient is summed over blocks of at most this
+#: many (benchmarks/RESULTS.md, "Controller tuning").
+GRADIENT_BLOCK = 256
+
+
+class BlockedGradient:
+    """The mean cost of a batch and its gradient, summed over blocks of at most `block`
+    vehicles (one compiled reverse pass; the last block padded with copies of a vehicle that
+    weigh nothing)."""
+
+    def __init__(self, objective, batch: int, block: int):
+        self.batch = batch
+        self.count = -(-batch // block)
+        self.size = -(-batch // self.count)  # blocks as even as the batch allows
+
+        def total(theta, inputs, weight):
+            return jnp.sum(weight * objective(theta, inputs)[1]["cost"])
+
+        self.fn = jax.jit(jax.value_and_grad(total), compiler_options=COMPILER_OPTIONS)
+        self.compiled = None
+
+    def _blocks(self, inputs: dict[str, np.ndarray]):
+        for k in range(self.count):
+            lo, hi = k * self.size, min((k + 1) * self.size, self.batch)
+            pad = self.size - (hi - lo)
+            block = {
+                key: np.concatenate([x[lo:hi]] + [x[hi - 1 : hi]] * pad) if pad else x[lo:hi]
+                for key, x in inputs.items()
+            }
+            weight = np.concatenate([np.ones(hi - lo), np.zeros(pad)])
+            yield block, weight.astype(inputs["mass"].dtype)
+
+    def compile(self, theta: Array, inputs: dict[str, np.ndarray]) -> None:
+        block, weight = next(self._blocks(inputs))
+        self.compiled = self.fn.lower(theta, block, weight).compile()
+
+    def __call__(self, theta: Array, inputs: dict[str, np.ndarray]):
+        if self.compiled is None:
+            self.compile(theta, inputs)
+        value, grad = 0.0, 0.0
+        for block, weight in self._blocks(inputs):
+            v, g = self.compiled(theta, block, weight)
+            value, grad = value + v, grad + g
+        return value / self.batch, grad / self.batch
+
+
 class _Batches:
     """The tuning batches: vehicles of the study drawn with the tuning seed; iteration i flies
     vehicles i B ... (i + 1) B - 1 when stochastic, else vehicles 0 ... B - 1."""
@@ -227,9 +276,7 @@ def tune(
     high = np.concatenate([np.log(bounds[n][1]) for n in coords.names])
     dtype = _np_dtype(study)
     objective = make_objective(study, config, steps)
-    value_and_grad = jax.jit(
-        jax.value_and_grad(lambda th, x: objective(th, x)[0]), compiler_options=COMPILER_OPTIONS
-    )
+    gradient = BlockedGradient(objective, config.batch, GRADIENT_BLOCK)
     batches = _Batches(study, config, config.iterations)
     vehicle_steps = config.batch * steps
     history: list[dict[str, Any]] = []
@@ -264,7 +311,7 @@ def tune(
             flush=True,
         )
     compile_start = time.perf_counter()
-    compiled = value_and_grad.lower(jnp.asarray(theta0, dtype), batches(0)).compile()
+    gradient.compile(jnp.asarray(theta0, dtype), batches(0))
     compile_s = time.perf_counter() - compile_start
     started = time.perf_counter()
     bar = Progress(config.iterations, progress, terminal_only=False, desc="tune", unit="it")
@@ -274,7 +321,7 @@ def tune(
     best = (math.inf, theta0.copy())
     try:
         for i in range(config.iterations):
-            value, grad = compiled(jnp.asarray(theta, dtype), batches(i))
+            value, grad = gradient(jnp.asarray(theta, dtype), batches(i))
             value, grad = float(value), np.asarray(grad, np.float64)
             if not (math.isfinite(value) and np.all(np.isfinite(grad))):
                 save_best(best[1], f"jaxquad tune: best gains before iteration {i + 1}")
