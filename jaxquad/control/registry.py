@@ -47,13 +47,29 @@ GAINS: dict[str, dict[str, tuple[int, ...]]] = {
 _CLASSES = {"pd": "PDHover", "cascaded": "Cascaded", "se3": "SE3", "lqr": "LQRHover"}
 
 
+def controller_name(policy: Any) -> str:
+    """The registry name of the controller inside `policy`, found through the ``policy``
+    fields of its wrappers (sample and hold, measurements, recorders)."""
+    while type(policy).__name__ not in _CLASSES.values():
+        if not hasattr(policy, "policy"):
+            raise ValueError(f"no controller in {type(policy).__name__}")
+        policy = policy.policy
+    return next(k for k, v in _CLASSES.items() if v == type(policy).__name__)
+
+
+def _controller_of(policy: Any) -> Any:
+    while type(policy).__name__ not in _CLASSES.values():
+        policy = policy.policy
+    return policy
+
+
 def with_gains(policy: Any, gains: dict[str, Any]) -> Any:
     """`policy` with gains replaced: the first controller found through the ``policy`` fields
     of its wrappers (sample and hold, measurements, recorders) gets ``replace(**gains)``,
     each value broadcast to the gain's shape. Works on any pytree of the same structure (an
     axes tree for `batch_rollout`'s ``policy_axes``, say)."""
     if type(policy).__name__ in _CLASSES.values():
-        name = next(k for k, v in _CLASSES.items() if v == type(policy).__name__)
+        name = controller_name(policy)
         shapes = GAINS[name]
         unknown = [k for k in gains if k not in shapes]
         if unknown:
@@ -66,10 +82,9 @@ def with_gains(policy: Any, gains: dict[str, Any]) -> Any:
 
 def gains_of(policy: Any) -> dict[str, np.ndarray]:
     """The gains of the controller inside `policy` (see `with_gains`), as NumPy arrays."""
-    while type(policy).__name__ not in _CLASSES.values():
-        policy = policy.policy
-    name = next(k for k, v in _CLASSES.items() if v == type(policy).__name__)
-    return {k: np.asarray(getattr(policy, k)) for k in GAINS[name]}
+    name = controller_name(policy)
+    inner = _controller_of(policy)
+    return {k: np.asarray(getattr(inner, k)) for k in GAINS[name]}
 
 
 def make_controller(name: str, params: Params, reference: Any = None) -> Policy:

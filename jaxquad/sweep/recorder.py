@@ -198,12 +198,9 @@ def set_gains(policy: Policy, gains: dict[str, Any], dtype: Any) -> Policy:
     if not gains:
         return policy
     from jaxquad.control import GAINS
-    from jaxquad.control.registry import _CLASSES
+    from jaxquad.control.registry import controller_name
 
-    inner = policy
-    while type(inner).__name__ not in _CLASSES.values():
-        inner = inner.policy
-    name = next(k for k, v in _CLASSES.items() if v == type(inner).__name__)
+    name = controller_name(policy)
     values = {}
     for key, value in gains.items():
         value = jnp.asarray(value, dtype)

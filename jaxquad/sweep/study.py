@@ -471,14 +471,21 @@ def _flatten_toml(values: Mapping[str, Any], source: str) -> dict[str, Any]:
     return flat
 
 
+def read_toml(path: str | Path, what: str = "study file") -> dict[str, Any]:
+    """A TOML file's tables; a missing or unreadable file or invalid TOML is a one-line error
+    naming the file (and `what` it is)."""
+    path = Path(path)
+    text = read_text(path, what)
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise UserError(f"{path}: invalid TOML: {exc}") from None
+
+
 def load_study(path: str | Path) -> Study:
     """Read and validate a study TOML file; errors name the file and key (or line)."""
     path = Path(path)
-    text = read_text(path, "study file")
-    try:
-        values = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"{path}: invalid TOML: {exc}") from None
+    values = read_toml(path)
     flat = _flatten_toml(values, str(path))
     if "spread" in flat:
         # A study file that gives a [spread] table sweeps exactly what it lists.
@@ -491,11 +498,7 @@ def read_gains_file(path: str | Path, controller: str) -> dict[str, tuple[float,
     holding ``gains = {...}`` and optionally ``name``, as `jaxquad tune` writes it, or any
     study file) for `controller`; errors name the file and key."""
     path = Path(path)
-    text = read_text(path, "gains file")
-    try:
-        values = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"{path}: invalid TOML: {exc}") from None
+    values = read_toml(path, "gains file")
     table = values.get("controller")
     if not isinstance(table, Mapping) or "gains" not in table:
         raise UserError(f"{path}: no [controller] table with gains = {{...}}")

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -13,7 +12,6 @@ from typing import Any
 import numpy as np
 
 from jaxquad.errors import UserError
-from jaxquad.multirotor.params import read_text
 
 OPTIMIZERS = ("adam", "lbfgs")
 BASELINES = ("none", "random", "cma")
@@ -195,12 +193,10 @@ def tune_config(
 
 def read_tune_table(path: str | Path) -> dict[str, Any]:
     """The [tune] table of a study file ({} without one)."""
+    from jaxquad.sweep.study import read_toml
+
     path = Path(path)
-    try:
-        values = tomllib.loads(read_text(path, "study file"))
-    except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"{path}: invalid TOML: {exc}") from None
-    table = values.get("tune", {})
+    table = read_toml(path).get("tune", {})
     if not isinstance(table, Mapping):
         raise UserError(f"{path}: key 'tune': expected a table")
     return dict(table)

@@ -63,7 +63,8 @@ class Cost(Policy):
         offset = state.pos - self.reference.position(t).astype(dtype)
         e2 = jnp.sum(offset**2)
         d2 = self.envelope.astype(dtype) ** 2
-        tilt = 2.0 * (state.quat[0] ** 2 + state.quat[1] ** 2)  # 1 - cos(tilt)
+        # 1 - cos(tilt) = 1 - _tilt_cos(quat), written so that small tilts keep their digits.
+        tilt = 2.0 * (state.quat[0] ** 2 + state.quat[1] ** 2)
         effort = jnp.mean(((command - self.w_hover) / self.w_hover) ** 2)
         return CostMemory(
             inner=inner,

@@ -25,7 +25,7 @@ from jaxquad.io import _atomic_write
 from jaxquad.multirotor.params import toml_value
 from jaxquad.sweep.engine import _check_precision, simulate_vehicles
 from jaxquad.sweep.sampling import sample_vehicles
-from jaxquad.sweep.study import Study, study_to_toml
+from jaxquad.sweep.study import Study, _dtype, study_to_toml
 from jaxquad.sweep.summary import _json_safe, summarize
 from jaxquad.tuning.config import TuneConfig, _at, check_bounds
 from jaxquad.tuning.objective import (
@@ -94,44 +94,36 @@ class _Evaluator:
         self.sample = sample_vehicles(self.study)
 
     def __call__(self, gains: dict[str, Any]) -> dict[str, Any]:
-        return _evaluate(self, gains)
-
-
-def _evaluate(evaluator: _Evaluator, gains: dict[str, Any]) -> dict[str, Any]:
-    study, config, fn, sample = evaluator.study, evaluator.config, evaluator.fn, evaluator.sample
-    n = study.n
-    flown = study.replace(gains={k: list(np.ravel(v)) for k, v in gains.items()})
-    results = simulate_vehicles(flown)
-    summary = summarize(flown, results)
-    coords = coordinates(flown, config)
-    theta = jnp.asarray(coords.theta(gains), _np_dtype(study))
-    parts = {k: [] for k in ("cost", "error")}
-    block = 4096
-    for lo in range(0, n, block):
-        inputs = input_arrays(flown, {k: v[lo : lo + block] for k, v in sample.items()})
-        out = fn(theta, inputs)
-        for k in parts:
-            parts[k].append(np.asarray(out[k], np.float64))
-    cost, error = np.concatenate(parts["cost"]), np.concatenate(parts["error"])
-    out = {
-        "recovered": summary["recovered"]["fraction"],
-        "diverged": summary["diverged"]["fraction"],
-        "objective": float(np.mean(cost)),
-        "position_error_integral": float(np.mean(error)),
-        "per_vehicle": {
-            "settle_time": results["settle_time"],
-            "position_error_integral": error,
-            "diverged": results["diverged"],
-        },
-        "summary": summary,
-    }
-    for metric in ("settle_time", "altitude_lost", "final_error", "peak_tilt"):
-        out[metric] = summary["metrics"][metric].get("mean")
-    return out
-
-
-def _np_dtype(study: Study) -> Any:
-    return np.float64 if study.precision == "float64" else np.float32
+        study, config, fn, sample = self.study, self.config, self.fn, self.sample
+        n = study.n
+        flown = study.replace(gains={k: list(np.ravel(v)) for k, v in gains.items()})
+        results = simulate_vehicles(flown)
+        summary = summarize(flown, results)
+        coords = coordinates(flown, config)
+        theta = jnp.asarray(coords.theta(gains), _dtype(study))
+        parts = {k: [] for k in ("cost", "error")}
+        block = 4096
+        for lo in range(0, n, block):
+            inputs = input_arrays(flown, {k: v[lo : lo + block] for k, v in sample.items()})
+            out = fn(theta, inputs)
+            for k in parts:
+                parts[k].append(np.asarray(out[k], np.float64))
+        cost, error = np.concatenate(parts["cost"]), np.concatenate(parts["error"])
+        out = {
+            "recovered": summary["recovered"]["fraction"],
+            "diverged": summary["diverged"]["fraction"],
+            "objective": float(np.mean(cost)),
+            "position_error_integral": float(np.mean(error)),
+            "per_vehicle": {
+                "settle_time": results["settle_time"],
+                "position_error_integral": error,
+                "diverged": results["diverged"],
+            },
+            "summary": summary,
+        }
+        for metric in ("settle_time", "altitude_lost", "final_error", "peak_tilt"):
+            out[metric] = summary["metrics"][metric].get("mean")
+        return out
 
 
 #: Vehicles per reverse pass: the reverse pass of a larger block costs more per vehicle (its
@@ -274,14 +266,13 @@ def tune(
     theta0 = coords.theta(start)
     low = np.concatenate([np.log(bounds[n][0]) for n in coords.names])
     high = np.concatenate([np.log(bounds[n][1]) for n in coords.names])
-    dtype = _np_dtype(study)
+    dtype = _dtype(study)
     objective = make_objective(study, config, steps)
     gradient = BlockedGradient(objective, config.batch, GRADIENT_BLOCK)
     batches = _Batches(study, config, config.iterations)
     vehicle_steps = config.batch * steps
     history: list[dict[str, Any]] = []
     labels = coords.labels()
-    history_rows: list[list[Any]] = []
     if out is not None:
         (out / "gains.toml").unlink(missing_ok=True)
 
@@ -289,12 +280,12 @@ def tune(
         history.append(row)
         if out is None:
             return
-        history_rows.append(
-            [row["method"], row["iteration"], row["vehicle_steps"], row["objective"]]
-            + list(row["gains"])
-        )
         header = ["method", "iteration", "vehicle_steps", "objective"] + labels
-        lines = [",".join(header)] + [",".join(str(x) for x in r) for r in history_rows]
+        rows = [
+            [r["method"], r["iteration"], r["vehicle_steps"], r["objective"], *r["gains"]]
+            for r in history
+        ]
+        lines = [",".join(header)] + [",".join(str(x) for x in r) for r in rows]
         _write_text(out / "history.csv", "\n".join(lines) + "\n")
 
     def save_best(theta: np.ndarray, note: str) -> None:
