@@ -8,7 +8,8 @@ The vehicle model comes first in every call::
     states = jaxquad.rollout(params, state0, commands, dt=1e-3)
 
 Importing jaxquad adds `jaxquad.XLA_FLAGS` to the XLA_FLAGS environment variable when JAX has
-not started yet (XLA:CPU then compiles each rollout's step loop into one kernel); set
+not started yet (XLA:CPU then compiles each rollout's step loop into one kernel, with 512-bit
+vectors where the CPU has them); set
 ``JAXQUAD_XLA_FLAGS=0`` to leave XLA_FLAGS alone.
 """
 

@@ -5,14 +5,19 @@ XLA:CPU compiles a while loop whose body accesses fewer than
 of one iteration) into one kernel; any larger loop runs its body's kernels one by one through
 XLA's thunk executor. At 16 MiB the step loop of each `batch_rollout` block, the loop over the
 blocks and the reverse loop of a gradient each become one kernel, which is most of the
-rollout's speed on the CPU (`benchmarks/RESULTS.md`, "Fast by default").
+rollout's speed on the CPU (`benchmarks/RESULTS.md`, "Fast by default"). The second flag,
+512-bit vectors where the CPU has AVX-512, is one of `jaxquad.COMPILER_OPTIONS`, which reach
+only the outermost `jax.jit` of a program: as a flag it reaches a user's own ``jax.jit`` of a
+rollout too. (The other option, XLA's elemental fusion emitters, stays out of the flags: it
+made optax training loops inside one ``fori_loop`` 1.7-3x slower.)
 
 The threshold is read from the XLA_FLAGS environment variable once, when JAX starts its
 backends, and cannot be given to one `jax.jit` (it is an entry of XLA's
 ``xla_backend_extra_options`` map, which JAX's ``compiler_options`` cannot set). So
 ``import jaxquad`` adds `XLA_FLAGS` to the environment when JAX has not started yet:
 
-- a threshold already in XLA_FLAGS is kept (yours wins), as is every other flag there;
+- a flag already in XLA_FLAGS is kept (yours wins: a threshold or a vector width of your
+  own), as is every other flag there;
 - ``JAXQUAD_XLA_FLAGS=0`` in the environment opts out (nothing is added, nothing warned);
 - when JAX started before jaxquad was imported, the first CPU rollout warns once, naming the
   line that fixes it.
@@ -28,9 +33,14 @@ import warnings
 
 __all__ = ["XLA_FLAGS", "OPT_OUT", "arrange", "use_xla_flags", "small_loops", "warn_if_missing"]
 
-XLA_FLAGS = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=16777216"
-OPT_OUT = "JAXQUAD_XLA_FLAGS"  # "0" (or "off", "false", "no"): leave XLA_FLAGS alone
 _SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
+# (name looked for in the user's XLA_FLAGS, the flag added when it is absent)
+_FLAGS = (
+    (_SMALL_LOOP_OPTION, f"--xla_backend_extra_options={_SMALL_LOOP_OPTION}=16777216"),
+    ("--xla_cpu_prefer_vector_width", "--xla_cpu_prefer_vector_width=512"),
+)
+XLA_FLAGS = " ".join(flag for _, flag in _FLAGS)
+OPT_OUT = "JAXQUAD_XLA_FLAGS"  # "0" (or "off", "false", "no"): leave XLA_FLAGS alone
 
 _state = {"warned": False}
 
@@ -62,10 +72,14 @@ def small_loops() -> bool:
     return False
 
 
+def _missing(flags: str) -> list[str]:
+    """jaxquad's flags whose setting `flags` (the user's XLA_FLAGS) does not name."""
+    return [flag for name, flag in _FLAGS if name not in flags]
+
+
 def _add() -> str:
     flags = os.environ.get("XLA_FLAGS", "")
-    if _SMALL_LOOP_OPTION not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} {XLA_FLAGS}".strip()
+    os.environ["XLA_FLAGS"] = " ".join([flags, *_missing(flags)]).strip()
     return os.environ["XLA_FLAGS"]
 
 
@@ -79,13 +93,13 @@ def arrange() -> None:
 def use_xla_flags() -> str:
     """Add `jaxquad.XLA_FLAGS` to the XLA_FLAGS environment variable, for XLA to read when
     JAX starts its backends (``import jaxquad`` already does this unless ``JAXQUAD_XLA_FLAGS=0``).
-    A small-loop threshold already in XLA_FLAGS is kept (yours wins), as is every other flag.
+    A flag already in XLA_FLAGS is kept (yours wins), as is every other flag.
 
     Returns the XLA_FLAGS it leaves. Raises RuntimeError when JAX has already started and the
     flags are not in effect (XLA reads XLA_FLAGS once).
     """
     flags = os.environ.get("XLA_FLAGS", "")
-    if _SMALL_LOOP_OPTION in flags:
+    if not _missing(flags):
         return flags
     if jax_started():
         raise RuntimeError(

@@ -14,8 +14,8 @@ from jaxquad.fast import forward_chunk
 
 @pytest.mark.slow
 def test_compiler_options_change_compile_time_only():
-    """A program compiled with jaxquad.COMPILER_OPTIONS (XLA's elemental CPU emitters) gives
-    the states and gradients of XLA's default options: the crazyflie (rotor drag, motor lag)
+    """A program compiled with jaxquad.COMPILER_OPTIONS (XLA's elemental CPU emitters, 512-bit
+    vectors) gives the states and gradients of XLA's default options: the crazyflie (rotor drag, motor lag)
     under random commands, and the gradient of a loss of its final state (Euler steps) with
     respect to every parameter."""
     p = jq.preset("crazyflie")
@@ -35,10 +35,13 @@ def test_compiler_options_change_compile_time_only():
     def run(fn, options):
         return jax.jit(fn, compiler_options=options).lower(p).compile()(p)
 
-    got, ref = run(final, jq.COMPILER_OPTIONS), run(final, None)
+    # XLA's own defaults, spelled out: this process runs with jaxquad.XLA_FLAGS, which set
+    # COMPILER_OPTIONS' vector width.
+    xla_defaults = {"xla_cpu_use_fusion_emitters": True, "xla_cpu_prefer_vector_width": 256}
+    got, ref = run(final, jq.COMPILER_OPTIONS), run(final, xla_defaults)
     assert np.all(np.isfinite(got.pos)) and float(jnp.max(jnp.abs(got.pos))) > 1e-3
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15), got, ref)
-    got, ref = run(jax.grad(loss), jq.COMPILER_OPTIONS), run(jax.grad(loss), None)
+    got, ref = run(jax.grad(loss), jq.COMPILER_OPTIONS), run(jax.grad(loss), xla_defaults)
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-300), got, ref)
 
 
@@ -91,6 +94,7 @@ def test_xla_flags_compile_each_blocks_step_loop_into_one_kernel(tmp_path):
 
 
 _THRESHOLD_2M = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=2097152"
+_USER_CODEGEN = "--xla_cpu_prefer_vector_width=256"
 _IMPORT_CHILD = """
 import json, os, sys, warnings
 if sys.argv[1] == "jax-first":
@@ -114,18 +118,25 @@ print(json.dumps({"flags": flags, "warnings": [str(w.message) for w in caught]})
 @pytest.mark.parametrize(
     ("mode", "env", "flags", "warns"),
     [
-        ("plain", {}, [jq.XLA_FLAGS], False),
+        ("plain", {}, jq.XLA_FLAGS.split(), False),
         # the user's other flags are kept, their threshold wins
         (
             "plain",
             {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"},
-            ["--xla_force_host_platform_device_count=2", jq.XLA_FLAGS],
+            ["--xla_force_host_platform_device_count=2", *jq.XLA_FLAGS.split()],
             False,
         ),
         (
             "plain",
             {"XLA_FLAGS": _THRESHOLD_2M},
-            [_THRESHOLD_2M],
+            [_THRESHOLD_2M, *jq.XLA_FLAGS.split()[1:]],
+            False,
+        ),
+        # a vector width of the user's own is kept too
+        (
+            "plain",
+            {"XLA_FLAGS": _USER_CODEGEN},
+            [*_USER_CODEGEN.split(), jq.XLA_FLAGS.split()[0]],
             False,
         ),
         ("plain", {"JAXQUAD_XLA_FLAGS": "0"}, [], False),
@@ -149,9 +160,13 @@ def test_import_arranges_xla_flags_or_warns_once(mode, env, flags, warns):
 def test_use_xla_flags_keeps_a_threshold_and_refuses_once_jax_started(monkeypatch):
 
     jnp.ones(1).block_until_ready()  # JAX has started in this process
-    mine = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=2097152"
-    monkeypatch.setenv("XLA_FLAGS", f"--xla_force_host_platform_device_count=1 {mine}")
-    assert jq.use_xla_flags() == f"--xla_force_host_platform_device_count=1 {mine}"
+    mine = f"--xla_force_host_platform_device_count=1 {_THRESHOLD_2M} {_USER_CODEGEN}"
+    monkeypatch.setenv("XLA_FLAGS", mine)
+    assert jq.use_xla_flags() == mine  # every flag of jaxquad's is set: nothing to add
+    assert forward_chunk("auto") == 64
+    monkeypatch.setenv("XLA_FLAGS", _THRESHOLD_2M)  # the vector width missing
+    with pytest.raises(RuntimeError, match="already started"):
+        jq.use_xla_flags()
     assert forward_chunk("auto") == 64
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
     with pytest.raises(RuntimeError, match="already started"):
