@@ -6,6 +6,9 @@ values (and the derivatives) of the plain code: every force term on and off, qua
 Euler states, 4 and 6 rotors, commands and policies.
 """
 
+import dataclasses
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,6 +16,7 @@ import pytest
 
 import jaxquad as jq
 from jaxquad import fast as _fast
+from jaxquad._pytree import pytree_dataclass
 from jaxquad.multirotor.params import Terms
 
 TERM_NAMES = ("drag", "rotor_drag", "motor_lag", "gyroscopic", "saturation", "ground_effect")
@@ -262,3 +266,89 @@ def test_held_policies_sample_all_vehicles_under_one_branch_as_each_alone():
     h = 1e-6
     fd = (loss(params.mass + h) - loss(params.mass - h)) / (2 * h)
     np.testing.assert_allclose(jax.grad(loss)(params.mass), fd, rtol=1e-6)
+
+
+def _batch(tree, n, rng, scale):
+    """One vehicle's pytree as n perturbed vehicles on the last axis of every leaf."""
+    return jax.tree.map(
+        lambda x: jnp.asarray(np.asarray(x)[..., None] + rng.normal(0.0, scale, x.shape + (n,))),
+        tree,
+    )
+
+
+@pytest.mark.parametrize("name", ["se3", "cascaded", "pd", "lqr"])
+def test_vehicles_last_evaluation_equals_vmap_for_every_controller(name):
+    """`batch_last_call` (every value with the vehicles on its last axis) gives the memory
+    and commands of ``jax.vmap`` for each controller held at a rate, in float64: the hold's
+    clock stays unbatched (one branch), its integral and command per vehicle."""
+    from jaxquad.fast.batch_last import batch_last_call
+
+    params = jq.preset("crazyflie")
+    held = jq.sample_and_hold(jq.make_controller(name, params), 500.0)
+    one = jq.hover_state(params)
+    n, rng = 37, np.random.default_rng(3)
+    state = _batch(one, n, rng, 0.2)
+    memory = jax.vmap(lambda s: held.init(s, 0.0), in_axes=-1, out_axes=-1)(state)
+    memory = dataclasses.replace(memory, next_time=jnp.asarray(0.0))  # the clock: one for all
+    axes = dataclasses.replace(jax.tree.map(lambda _: -1, memory), next_time=None)
+    flags = dataclasses.replace(jax.tree.map(lambda _: True, memory), next_time=False)
+    everything = jax.tree.map(lambda _: True, state)
+    rate = jnp.asarray(500.0)
+
+    def update(m, s):
+        return held.update(m, 0.0, s, 1 / rate)
+
+    ref = jax.vmap(update, in_axes=(axes, -1), out_axes=axes)(memory, state)
+    got = batch_last_call(update, (memory, state), (flags, everything), flags, n)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-9), got, ref)
+    assert float(jnp.std(ref.command)) > 1.0  # the vehicles' commands differ
+
+    def command(m, s):
+        return held(m, 0.0, s)
+
+    ref_w = jax.vmap(command, in_axes=(axes, -1), out_axes=-1)(ref, state)
+    got_w = batch_last_call(command, (ref, state), (flags, everything), True, n)
+    np.testing.assert_allclose(got_w, ref_w, rtol=1e-12, atol=1e-9)
+
+
+def test_vehicles_last_evaluation_refuses_what_it_has_no_rule_for():
+    """A matrix product and a branch on a per-vehicle value have no rule: `Unsupported`, and
+    a policy of them still flies in `batch_rollout` (by `jax.vmap`), as each vehicle alone."""
+    from jaxquad.fast.batch_last import Unsupported, batch_last_call
+
+    x = jnp.ones((3, 5))
+    with pytest.raises(Unsupported, match="dot_general"):
+        batch_last_call(lambda v: jnp.eye(3) @ v, (x,), (True,), True, 5)
+    with pytest.raises(Unsupported, match="predicate"):
+        batch_last_call(
+            lambda v: jax.lax.cond(v[0] > 0, lambda: v, lambda: -v), (x,), (True,), True, 5
+        )
+
+    params = jq.preset("seed004")
+
+    @pytree_dataclass
+    class Odd(jq.Policy):  # PD, its command through a matrix product and a per-vehicle branch
+        pd: Any
+
+        def init(self, state0, t0):
+            return self.pd.init(state0, t0)
+
+        def update(self, memory, t, state, dt):
+            return self.pd.update(memory, t, state, dt)
+
+        def __call__(self, memory, t, state):
+            w = jnp.eye(4) @ self.pd(memory, t, state)
+            return jax.lax.cond(state.omega[0] > 0, lambda: w, lambda: w * 1.0)
+
+    odd = Odd(jq.make_pd_hover(params))
+
+    n, rng = 5, np.random.default_rng(1)
+    s0 = jax.vmap(lambda _: jq.hover_state(params))(jnp.arange(n))
+    s0 = s0.replace(omega=jnp.asarray(rng.normal(0.0, 0.5, (n, 3))))
+    got = jq.batch_rollout(params, s0, odd, 1e-3, steps=50, save="final")
+    for i in range(n):
+        alone = jq.rollout(
+            params, jax.tree.map(lambda a, i=i: a[i], s0), odd, 1e-3, steps=50, save="final"
+        )
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(alone), strict=True):
+            np.testing.assert_allclose(a[i], b, rtol=1e-9, atol=1e-9)

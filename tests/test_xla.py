@@ -15,9 +15,9 @@ from jaxquad.fast import forward_chunk
 @pytest.mark.slow
 def test_compiler_options_change_compile_time_only():
     """A program compiled with jaxquad.COMPILER_OPTIONS (XLA's elemental CPU emitters, 512-bit
-    vectors) gives the states and gradients of XLA's default options: the crazyflie (rotor drag, motor lag)
-    under random commands, and the gradient of a loss of its final state (Euler steps) with
-    respect to every parameter."""
+    vectors) gives the states and gradients of XLA's default options: the crazyflie (rotor
+    drag, motor lag) under random commands, and the gradient of a loss of its final state
+    (Euler steps) with respect to every parameter."""
     p = jq.preset("crazyflie")
     n = 6
     rng = np.random.default_rng(4)

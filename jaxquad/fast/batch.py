@@ -62,6 +62,7 @@ def block_rollout(
             jnp.asarray(t0, dtype),
             jnp.asarray(dt, dtype),
             policy_batched or None,
+            interpret=not derivative and rule == "recompute",  # forward code only
         )
     out = scan_rollout(
         to_batch_last(params),

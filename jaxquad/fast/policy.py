@@ -12,6 +12,7 @@ import jax.numpy as jnp
 from jax.extend.core import Literal
 
 from jaxquad._pytree import pytree_dataclass, static_field
+from jaxquad.fast.batch_last import Unsupported, batch_last_call
 from jaxquad.multirotor.policy import Policy
 from jaxquad.wind import batched_leaves
 
@@ -62,11 +63,15 @@ class BatchLastPolicy(Policy):
     `SampleAndHold`). Such a leaf stays unbatched, so a `lax.cond` on it stays a branch for
     the whole batch (a held controller is computed only at the steps that sample) instead of
     becoming a select that computes and discards it for every vehicle at every step.
+
+    interpret: evaluate the policy with `jaxquad.fast.batch_last` (every value vehicles-last,
+    for forward code), falling back to `jax.vmap` for a primitive it has no rule for.
     """
 
     policy: Policy
     shared: tuple[bool, ...] = static_field()
     batched: tuple[bool, ...] = static_field(default=())
+    interpret: bool = static_field(default=False)
 
     @classmethod
     def of(
@@ -76,6 +81,7 @@ class BatchLastPolicy(Policy):
         t0: Array,
         dt: Array,
         batched: tuple[bool, ...] | None = None,
+        interpret: bool = False,
     ) -> BatchLastPolicy:
         """The wrapper of `policy` for a batch-last `state0`, with its shared leaves found
         from one vehicle's init and update. batched: the policy's leaves that carry the
@@ -98,7 +104,7 @@ class BatchLastPolicy(Policy):
             )
             grown = [a or b for a, b in zip(init, after, strict=True)]
             if grown == init:
-                return cls(policy, tuple(not b for b in init), batched)
+                return cls(policy, tuple(not b for b in init), batched, interpret)
             init = grown
 
     def _one(self, policy):
@@ -131,10 +137,31 @@ class BatchLastPolicy(Policy):
             out_axes=self._axes(memory),
         )(self.policy, state0)
 
+    def _vehicles_last(self, one, memory, state, out_batched):
+        """one(policy, memory, state) by `batch_last_call`, or None where it has no rule."""
+        if not self.interpret:
+            return None
+        flags = (
+            jax.tree.unflatten(
+                jax.tree.structure(self.policy),
+                list(self.batched or (False,) * len(jax.tree.leaves(self.policy))),
+            ),
+            self._memory_flags(memory),
+            jax.tree.map(lambda _: True, state),
+        )
+        n = jax.tree.leaves(state)[0].shape[-1]
+        try:
+            return batch_last_call(one, (self.policy, memory, state), flags, out_batched, n)
+        except Unsupported:
+            return None
+
     def update(self, memory, t, state, dt):
         def one(p, m, s):
             return p.update(m, t, s, dt)
 
+        out = self._vehicles_last(one, memory, state, self._memory_flags(memory))
+        if out is not None:
+            return out
         axes = self._axes(memory)
         return jax.vmap(one, in_axes=(self._policy_axes(), axes, -1), out_axes=axes)(
             self.policy, memory, state
@@ -144,9 +171,15 @@ class BatchLastPolicy(Policy):
         def one(p, m, s):
             return p(m, t, s)
 
+        out = self._vehicles_last(one, memory, state, True)
+        if out is not None:
+            return out
         return jax.vmap(one, in_axes=(self._policy_axes(), self._axes(memory), -1), out_axes=-1)(
             self.policy, memory, state
         )
+
+    def _memory_flags(self, memory):
+        return jax.tree.unflatten(jax.tree.structure(memory), [not s for s in self.shared])
 
     def per_vehicle(self, memory, n: int):
         """The memory with every leaf carrying the vehicles on its last axis."""
