@@ -4,14 +4,17 @@ the same run.
 
 Each mode runs in a child process of its own (XLA reads its flags once per process). RK4,
 float32, N = 1000 unless said; compiled apart from the timed runs, `block_until_ready`, the
-median of several runs; M vehicle-steps/s.
+median of several runs; M vehicle-steps/s. Each jaxquad case is also compiled with
+``compiler_options=jaxquad.COMPILER_OPTIONS``, as jaxquad's own programs (the sweep) are.
 
 - seed004 (motor lag), open loop, dt 1 ms, 1000 steps; also N = 2000 and N = 100 000;
 - the crazyflie preset (motor lag, rotor drag, saturation), open loop, dt 2 ms, 1000 steps,
   against crazyflow 0.4.0's RK4 with the same parameters (its model has no rotor drag);
+- the hexacopter preset, open loop, dt 2 ms, 1000 steps;
 - the crazyflie preset under SE(3) sampled and held at 500 Hz, dt 2 ms, 1000 steps, against
   crazyflow's attitude mode at 500 Hz (its own controller);
-- the gradient of a 500-step loss over 1000 seed004 vehicles with per-vehicle mass;
+- the gradient of a 500-step loss over 1000 seed004 vehicles with per-vehicle mass, against
+  crazyflow's gradient of the same loss with respect to its parameters;
 - the batch over 2 CPU devices (a child with ``--xla_force_host_platform_device_count=2``):
   one device, and inputs placed with a NamedSharding given to ``batch_rollout(...,
   mesh=mesh)`` and to a plain `jax.jit` that follows their sharding;
@@ -42,9 +45,14 @@ REPEATS = int(sys.argv[2])
 out = {"xla_flags": __import__("os").environ.get("XLA_FLAGS", "")}
 
 
-def measure(name, fn, args, vehicle_steps, repeats=REPEATS):
+def measure(name, fn, args, vehicle_steps, repeats=REPEATS, also_options=True, options=None):
+    # fn jitted as a user does (jax.jit(fn)) and, with also_options, also with
+    # compiler_options=jq.COMPILER_OPTIONS (as jaxquad's own programs are), as name_options.
+    if also_options:
+        measure(name + "_options", fn, args, vehicle_steps, repeats, False, jq.COMPILER_OPTIONS)
     start = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
+    jitted = jax.jit(fn, compiler_options=options)
+    compiled = jitted.lower(*args).compile()
     compile_s = time.perf_counter() - start
     jax.block_until_ready(compiled(*args))
     times = []
@@ -76,6 +84,12 @@ s0 = batch(cf, n)
 w = jnp.full((n, 1000, 4), float(jq.hover_speed(cf)) * 1.01, jnp.float32)
 measure("crazyflie_open", lambda s, c: jq.batch_rollout(cf, s, c, 2e-3, save="final"), (s0, w),
         n * 1000)
+hexa = jq.preset("hexacopter", dtype=jnp.float32)
+sh = batch(hexa, n)
+wh = jnp.full((n, 1000, 6), float(jq.hover_speed(hexa)) * 1.01, jnp.float32)
+measure("hexacopter_open", lambda s, c: jq.batch_rollout(hexa, s, c, 2e-3, save="final"),
+        (sh, wh), n * 1000)
+del wh
 se3 = control.sample_and_hold(control.make_controller("se3", cf), 500.0)
 measure("crazyflie_se3_500hz",
         lambda s: jq.batch_rollout(cf, s, se3, 2e-3, steps=1000, save="final"), (s0,), n * 1000)
@@ -101,12 +115,25 @@ try:
     sim, rpm = crazyflow_sim(cf, n, 2e-3, "rk4", jax.tree.map(np.asarray, s0))
     sim.rotor_vel_control(jnp.asarray(np.asarray(w[:, 0])[:, None, :] * rpm))
     data = sim.data
-    measure("crazyflow_rk4_open", lambda d: sim._step(d, n_steps=1000), (data,), n * 1000)
+    measure("crazyflow_rk4_open", lambda d: sim._step(d, n_steps=1000), (data,), n * 1000,
+            also_options=False)
     att = Sim(n_worlds=n, n_drones=1, control=Control.attitude, integrator=Integrator.rk4,
               freq=500, attitude_freq=500, device="cpu")
     att.attitude_control(jnp.zeros((n, 1, 4)).at[..., 3].set(0.3))
     data = att.data
-    measure("crazyflow_attitude_500hz", lambda d: att._step(d, n_steps=1000), (data,), n * 1000)
+    measure("crazyflow_attitude_500hz", lambda d: att._step(d, n_steps=1000), (data,), n * 1000,
+            also_options=False)
+    # crazyflow's gradient of the same loss (seed004, 1000 x 500 steps, RK4) w.r.t. its params
+    gsim, grpm = crazyflow_sim(seed, n, 1e-3, "rk4", jax.tree.map(np.asarray, sg))
+    gsim.rotor_vel_control(jnp.asarray(np.asarray(wg[:, 0])[:, None, :] * grpm))
+    gstep = gsim._step
+
+    def cf_loss(p, d):
+        o = gstep(d.replace(params=p), n_steps=500)
+        return jnp.sum(o.states.pos ** 2) + jnp.sum(o.states.ang_vel ** 2)
+
+    measure("crazyflow_gradient", jax.value_and_grad(cf_loss), (gsim.data.params, gsim.data),
+            n * 500, repeats=3, also_options=False)
 except ImportError as exc:
     out["crazyflow_note"] = str(exc)
 print(json.dumps(out))
@@ -121,11 +148,11 @@ for n in (1000, 10000):
     s0 = batch(seed, n)
     w = jnp.full((n, 1000, 4), float(jq.hover_speed(seed)) * 1.01, jnp.float32)
     fly = lambda s, c: jq.batch_rollout(seed, s, c, 1e-3, save="final")  # noqa: E731
-    measure(f"one_device_{n}", fly, (s0, w), n * 1000)
+    measure(f"one_device_{n}", fly, (s0, w), n * 1000, also_options=False)
     placed = (jax.device_put(s0, place), jax.device_put(w, place))  # as a user places them
     measure(f"mesh_{n}", lambda s, c: jq.batch_rollout(seed, s, c, 1e-3, save="final", mesh=mesh),
-            placed, n * 1000)
-    measure(f"jit_following_{n}", fly, placed, n * 1000)
+            placed, n * 1000, also_options=False)
+    measure(f"jit_following_{n}", fly, placed, n * 1000, also_options=False)
 print(json.dumps(out))
 """
 
@@ -188,22 +215,26 @@ def main(argv: list[str] | None = None) -> None:
         return x[k]["rate"] if k in x else float("nan")
 
     lines = [
-        "| case | default path M/s | JAXQUAD_XLA_FLAGS=0 M/s | peer in the same run M/s |",
-        "|---|---:|---:|---:|",
+        "| case | default path M/s (compile s) | with jaxquad.COMPILER_OPTIONS | "
+        "JAXQUAD_XLA_FLAGS=0 | peer in the same run M/s |",
+        "|---|---:|---:|---:|---:|",
     ]
     for key, label, peer in (
         ("seed004_open_1000", "seed004, open loop", None),
         ("seed004_open_2000", "seed004, open loop, N = 2000", None),
         ("seed004_open_100000", "seed004, open loop, N = 100 000", None),
         ("crazyflie_open", "crazyflie preset, open loop, dt 2 ms", "crazyflow_rk4_open"),
+        ("hexacopter_open", "hexacopter preset, open loop, dt 2 ms", None),
         ("crazyflie_se3_500hz", "crazyflie, SE(3) held at 500 Hz", "crazyflow_attitude_500hz"),
-        ("gradient", "gradient, 1000 x 500 steps, per-vehicle mass", None),
+        ("gradient", "gradient, 1000 x 500 steps, per-vehicle mass", "crazyflow_gradient"),
     ):
         p = ""
         if peer and peer in d:
-            p = f"{rate(d, peer):.2f} ({rate(d, key) / rate(d, peer):.1f}x)"
+            p = f"{rate(d, peer):.3g} ({rate(d, key) / rate(d, peer):.1f}x)"
+        opt = f"{key}_options"
         lines.append(
-            f"| {label} (compile {d[key]['compile_s']:.2f} s) | {rate(d, key):.2f} | "
+            f"| {label} | **{rate(d, key):.2f}** ({d[key]['compile_s']:.2f}) | "
+            f"{rate(d, opt):.2f} ({d[opt]['compile_s']:.2f}) | "
             f"{rate(o, key):.2f} ({rate(d, key) / rate(o, key):.2f}x) | {p} |"
         )
     dev = res["devices"]
@@ -213,13 +244,13 @@ def main(argv: list[str] | None = None) -> None:
             f"| 2 CPU devices, N = {n}: one / mesh= / jit following NamedSharding | {one:.2f} | "
             f"mesh= {rate(dev, f'mesh_{n}'):.2f} ({rate(dev, f'mesh_{n}') / one:.2f}x) | "
             f"jit following {rate(dev, f'jit_following_{n}'):.2f} "
-            f"({rate(dev, f'jit_following_{n}') / one:.2f}x) |"
+            f"({rate(dev, f'jit_following_{n}') / one:.2f}x) | |"
         )
     sd, so = res["sweep_default"], res["sweep_off"]
     lines.append(
         f"| Quickstart sweep (run.json; compile s) | {sd['vehicle_steps_per_s'] / 1e6:.2f} "
-        f"({sd['compile_s']:.2f} s) | {so['vehicle_steps_per_s'] / 1e6:.2f} "
-        f"({so['compile_s']:.2f} s) | |"
+        f"({sd['compile_s']:.2f}) | (its own) | {so['vehicle_steps_per_s'] / 1e6:.2f} "
+        f"({so['compile_s']:.2f}) | |"
     )
     lines.append(f"\nCPU: {res['cpu']}, {res['cores']} cores; {res['date']}")
     print("\n".join(lines))

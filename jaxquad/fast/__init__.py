@@ -8,6 +8,8 @@ same stages:
 - `batch`: the component-first layout (each state component a contiguous row of vehicles, so
   the step vectorises across them), block after block so each block stays in cache;
 - `policy`: policies evaluated for a block, with memory shared by all vehicles kept unbatched;
+- `batch_last`: a policy's jaxpr evaluated with the vehicles on the last axis of every value
+  (what `jax.vmap` does not keep), for forward code;
 - `devices`: batches split over a mesh's devices;
 - `derivative`: the derivative rule (each step recomputed in the reverse pass, its derivative
   code traced with block-wide parameters and the components taken apart, `components`).

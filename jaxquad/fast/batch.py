@@ -71,7 +71,7 @@ def block_rollout(
         policy,
         dt,
         t0,
-        None if wind is None else BatchLastWind.of(wind),
+        None if wind is None else BatchLastWind.of(wind, not derivative and rule == "recompute"),
         method=method,
         save=save,
         steps=steps,

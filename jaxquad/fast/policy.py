@@ -198,20 +198,22 @@ class BatchLastWind:
     batched: for each leaf of the model, whether it carries the vehicles (on its last axis).
     A model with no batched leaf is the same for every vehicle: its memory (turbulence
     filters) is then computed once for the block and only its value at each vehicle's
-    position is per vehicle.
+    position is per vehicle. interpret: its value at the vehicles' positions (every stage) by
+    `jaxquad.fast.batch_last`, as `BatchLastPolicy` does.
     """
 
     wind: Any
     batched: tuple[bool, ...] = static_field()
+    interpret: bool = static_field(default=False)
 
     @classmethod
-    def of(cls, wind: Any) -> BatchLastWind:
+    def of(cls, wind: Any, interpret: bool = False) -> BatchLastWind:
         """The wrapper of a batch-first model (`jaxquad.wind.batched_leaves` finds its
         batched leaves), with the batched leaves moved to the last axis."""
         leaves, tree = jax.tree.flatten(wind)
         flags = batched_leaves(wind)
         moved = [jnp.moveaxis(x, 0, -1) if b else x for x, b in zip(leaves, flags, strict=True)]
-        return cls(jax.tree.unflatten(tree, moved), flags)
+        return cls(jax.tree.unflatten(tree, moved), flags, interpret)
 
     def _axes(self):
         tree = jax.tree.structure(self.wind)
@@ -220,12 +222,12 @@ class BatchLastWind:
     def prepare(self, t0, dt, steps):
         if not any(self.batched):
             wind = self.wind.prepare(t0, dt, steps)
-            return BatchLastWind(wind, (False,) * len(jax.tree.leaves(wind)))
+            return BatchLastWind(wind, (False,) * len(jax.tree.leaves(wind)), self.interpret)
         # Per vehicle: every leaf of the prepared model then carries the vehicles.
         wind = jax.vmap(lambda w: w.prepare(t0, dt, steps), in_axes=(self._axes(),), out_axes=-1)(
             self.wind
         )
-        return BatchLastWind(wind, (True,) * len(jax.tree.leaves(wind)))
+        return BatchLastWind(wind, (True,) * len(jax.tree.leaves(wind)), self.interpret)
 
     def init(self, t0):
         if not any(self.batched):
@@ -241,6 +243,18 @@ class BatchLastWind:
 
     def __call__(self, memory, t, pos):
         memory_axis = -1 if any(self.batched) else None
+        if self.interpret:
+            flags = (
+                jax.tree.unflatten(jax.tree.structure(self.wind), list(self.batched)),
+                jax.tree.map(lambda _: memory_axis is not None, memory),
+                True,
+            )
+            try:
+                return batch_last_call(
+                    lambda w, m, p: w(m, t, p), (self.wind, memory, pos), flags, True, pos.shape[-1]
+                )
+            except Unsupported:
+                pass
         return jax.vmap(
             lambda w, m, p: w(m, t, p), in_axes=(self._axes(), memory_axis, -1), out_axes=-1
         )(self.wind, memory, pos)
