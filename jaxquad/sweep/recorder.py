@@ -16,7 +16,7 @@ import numpy as np
 from jaxquad import sensors
 from jaxquad._pytree import pytree_dataclass
 from jaxquad.control import make_controller, sample_and_hold, with_gains
-from jaxquad.integrate import batch_rollout, is_finite
+from jaxquad.integrate import SMALL_LOOP_CHUNK, batch_rollout, is_finite
 from jaxquad.multirotor.dynamics import hover_state
 from jaxquad.multirotor.params import (
     Params,
@@ -254,7 +254,9 @@ def _flight(study: Study) -> Callable[..., dict[str, Array]]:
             method=study.integrator,
             save=every if every else "final",
             steps=study.steps,
-            chunk=None,
+            # Blocks of 64 inside the device's block, whatever the XLA flags (the same
+            # compiled blocks, so the same bits, in every process): 1.7x the one block.
+            chunk=SMALL_LOOP_CHUNK,
             return_memory=True,
             wind=study_wind(study, inputs, dtype),
         )
