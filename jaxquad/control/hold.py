@@ -50,8 +50,9 @@ class SampleAndHold(Policy, _Replace):
         dtype = state0.pos.dtype
         t0 = jnp.asarray(t0, dtype)
         inner = self.policy.init(state0, t0)
-        command = jax.eval_shape(self.policy, inner, t0, state0)
-        return HoldMemory(inner, jnp.zeros(command.shape, dtype), t0)
+        # A command is one speed per rotor (not traced from the policy: tracing it once more
+        # per init was a fifth of the sweep's compile time).
+        return HoldMemory(inner, jnp.zeros(state0.rotor_speed.shape, dtype), t0)
 
     def due(self, memory: HoldMemory, t: Array, dt: Array) -> Array:
         """Whether the step starting at t samples: its midpoint reaches the next sample time.
