@@ -312,13 +312,14 @@ def test_vehicles_last_evaluation_equals_vmap_for_every_controller(name):
 
 
 def test_vehicles_last_evaluation_refuses_what_it_has_no_rule_for():
-    """A matrix product and a branch on a per-vehicle value have no rule: `Unsupported`, and
-    a policy of them still flies in `batch_rollout` (by `jax.vmap`), as each vehicle alone."""
+    """A gather at a per-vehicle index and a branch on a per-vehicle value have no rule:
+    `Unsupported`, and a policy with such a branch still flies in `batch_rollout` (by
+    `jax.vmap`), as each vehicle alone."""
     from jaxquad.fast.batch_last import Unsupported, batch_last_call
 
     x = jnp.ones((3, 5))
-    with pytest.raises(Unsupported, match="dot_general"):
-        batch_last_call(lambda v: jnp.eye(3) @ v, (x,), (True,), True, 5)
+    with pytest.raises(Unsupported):
+        batch_last_call(lambda v: v[jnp.argmax(v)], (x,), (True,), True, 5)
     with pytest.raises(Unsupported, match="predicate"):
         batch_last_call(
             lambda v: jax.lax.cond(v[0] > 0, lambda: v, lambda: -v), (x,), (True,), True, 5
@@ -352,3 +353,30 @@ def test_vehicles_last_evaluation_refuses_what_it_has_no_rule_for():
         )
         for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(alone), strict=True):
             np.testing.assert_allclose(a[i], b, rtol=1e-9, atol=1e-9)
+
+
+def test_vehicles_last_matrix_products_equal_vmap():
+    """Matrix products of one vehicle (matrix-vector, vector-matrix, with a shared matrix,
+    A A^T, dot, outer, batched einsums in any output order, one operand shared) evaluated
+    vehicles-last as products and sums give the values of ``jax.vmap``."""
+    from jaxquad.fast.batch_last import batch_last_call
+
+    rng, n = np.random.default_rng(0), 7
+    a, v = jnp.asarray(rng.normal(size=(3, 3, n))), jnp.asarray(rng.normal(size=(3, n)))
+    m = jnp.asarray(rng.normal(size=(4, 3)))
+    b, c = jnp.asarray(rng.normal(size=(2, 3, 4, n))), jnp.asarray(rng.normal(size=(2, 4, 5, n)))
+    cases = [
+        (lambda a, x: a @ x, (a, v), (True, True)),
+        (lambda a, x: x @ a, (a, v), (True, True)),
+        (lambda a, x: (m @ x)[:3] + a[0] * x, (a, v), (True, True)),
+        (lambda a, x: a @ a.T, (a, v), (True, True)),
+        (lambda a, x: jnp.dot(x, x), (a, v), (True, True)),
+        (lambda a, x: jnp.outer(x, x), (a, v), (True, True)),
+        (lambda b, c: jnp.einsum("bij,bjk->kib", b, c), (b, c), (True, True)),
+        (lambda b, c: jnp.einsum("bij,bjk->bik", b, c), (b, c[..., 0]), (True, False)),
+    ]
+    for fn, args, flags in cases:
+        axes = tuple(-1 if f else None for f in flags)
+        ref = jax.vmap(fn, in_axes=axes, out_axes=-1)(*args)
+        got = batch_last_call(fn, args, flags, True, n)
+        np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)

@@ -8,8 +8,9 @@ components, or gathers. Here every batched value keeps the vehicles on its last 
 component stays a contiguous row of vehicles, as in the physics (benchmarks/RESULTS.md).
 
 Only forward code is interpreted (custom derivative rules are inlined by their primal
-function); a primitive without a rule below raises `Unsupported` and the caller falls back
-to `jax.vmap`.
+function); a primitive without a rule below (a gather, a branch on a per-vehicle value, a
+random draw) raises `Unsupported` and the caller falls back to `jax.vmap`. Small matrix
+products become products and sums, each output a row of vehicles.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.extend.core import Literal
 
 __all__ = ["Unsupported", "evaluate", "batch_last_call"]
@@ -54,7 +56,7 @@ def _widen(x: Any, batched: bool, shape: tuple[int, ...], n: int) -> Any:
     if batched:
         if _shape(x, True) == shape:
             return x
-        return jnp.broadcast_to(x, shape + (n,))  # a scalar operand of an elementwise op
+        return jnp.broadcast_to(x, shape + (n,))  # an operand of an elementwise op to broadcast
     x = jnp.asarray(x)
     return jnp.broadcast_to(x.reshape(x.shape + (1,)), shape + (n,))
 
@@ -103,7 +105,7 @@ def _apply(eqn: Any, vals: list[Any], flags: list[bool], n: int) -> tuple[list[A
     params = dict(eqn.params)
     nout = len(eqn.outvars)
     if name in _ELEMENTWISE:
-        shape = max((_shape(x, b) for x, b in zip(vals, flags, strict=True)), key=len)
+        shape = np.broadcast_shapes(*(_shape(x, b) for x, b in zip(vals, flags, strict=True)))
         return _bind(eqn, [_widen(x, b, shape, n) for x, b in zip(vals, flags, strict=True)]), [
             True
         ] * nout
@@ -141,7 +143,29 @@ def _apply(eqn: Any, vals: list[Any], flags: list[bool], n: int) -> tuple[list[A
         return _bind(eqn, wide), [True] * nout
     if name == "unstack":
         return _bind(eqn, vals), [True] * nout
+    if name == "dot_general":
+        return [_dot_general(eqn, vals, flags, n)], [True]
     raise Unsupported(name)
+
+
+def _dot_general(eqn: Any, vals: list[Any], flags: list[bool], n: int) -> Any:
+    """A (small) matrix product of one vehicle as products and a sum over the contracted axes,
+    for every vehicle at once: each output a row of vehicles, where a batched `dot_general`
+    would run a tiny product per vehicle."""
+    (lc, rc), (lb, rb) = eqn.params["dimension_numbers"]
+    lhs, rhs = (_widen(x, b, _shape(x, b), n) for x, b in zip(vals, flags, strict=True))
+    lrank, rrank = lhs.ndim - 1, rhs.ndim - 1
+    lfree = [d for d in range(lrank) if d not in lc and d not in lb]
+    rfree = [d for d in range(rrank) if d not in rc and d not in rb]
+    # (batch, lhs free, contracted, vehicles) and (batch, rhs free, contracted, vehicles)
+    lhs = jnp.transpose(lhs, (*lb, *lfree, *lc, lrank))
+    rhs = jnp.transpose(rhs, (*rb, *rfree, *rc, rrank))
+    nb, nl, nr, nc = len(lb), len(lfree), len(rfree), len(lc)
+    lhs = jnp.expand_dims(lhs, tuple(range(nb + nl, nb + nl + nr)))
+    rhs = jnp.expand_dims(rhs, tuple(range(nb, nb + nl)))
+    out = jnp.sum(lhs * rhs, axis=tuple(range(nb + nl + nr, nb + nl + nr + nc)))
+    dtype = eqn.params.get("preferred_element_type")
+    return out if dtype is None else out.astype(dtype)
 
 
 def evaluate(

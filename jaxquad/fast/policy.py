@@ -154,6 +154,8 @@ class BatchLastPolicy(Policy):
             return batch_last_call(one, (self.policy, memory, state), flags, out_batched, n)
         except Unsupported:
             return None
+        except Exception:  # noqa: BLE001  (vmap then runs it, and raises a user's own error)
+            return None
 
     def update(self, memory, t, state, dt):
         def one(p, m, s):
@@ -253,7 +255,7 @@ class BatchLastWind:
                 return batch_last_call(
                     lambda w, m, p: w(m, t, p), (self.wind, memory, pos), flags, True, pos.shape[-1]
                 )
-            except Unsupported:
+            except Exception:  # noqa: BLE001  (Unsupported, or anything else: vmap decides)
                 pass
         return jax.vmap(
             lambda w, m, p: w(m, t, p), in_axes=(self._axes(), memory_axis, -1), out_axes=-1
