@@ -380,3 +380,36 @@ def test_vehicles_last_matrix_products_equal_vmap():
         ref = jax.vmap(fn, in_axes=axes, out_axes=-1)(*args)
         got = batch_last_call(fn, args, flags, True, n)
         np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
+
+
+def test_batch_rollout_evaluates_controllers_and_wind_vehicles_last(monkeypatch):
+    """The interpreter is what a forward rollout uses (its failures would fall back to vmap
+    unseen): a held SE(3) in Dryden turbulence is evaluated by it, policy and wind alike,
+    and so are the forward blocks of a gradient."""
+    from jaxquad.fast import batch_last
+    from jaxquad.fast import policy as fast_policy
+
+    used = []
+
+    def spy(fn, *args):
+        out = batch_last.batch_last_or_none(fn, *args)
+        used.append(out is not None)
+        return out
+
+    monkeypatch.setattr(fast_policy, "batch_last_or_none", spy)
+    params = jq.preset("crazyflie")
+    n = 3
+    held = jq.sample_and_hold(jq.make_se3(params), 500.0)
+    dryden = jq.wind.Dryden.per_vehicle(jq.wind.dryden([2.0, 0.0, 0.0], turbulence="light"), n)
+    s0 = jax.vmap(lambda _: jq.hover_state(params))(jnp.arange(n))
+    jq.batch_rollout(params, s0, held, 2e-3, steps=4, save="final", wind=dryden)
+    assert len(used) >= 3 and all(used)  # update, command and the air at the stages
+
+    used.clear()
+
+    def loss(mass):
+        out = jq.batch_rollout(params.replace(mass=mass), s0, held, 2e-3, steps=4, save="final")
+        return jnp.sum(out.pos**2)
+
+    jax.grad(loss)(params.mass)
+    assert used and all(used)

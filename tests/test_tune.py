@@ -51,18 +51,17 @@ population = 4
 """
 
 
+def _short_study(**changes):
+    """The default study in float64, 0.4 s at dt 2 ms with its controller held at 500 Hz."""
+    return default_study().replace(
+        duration=0.4, dt=0.002, hold=0.1, controller_rate=500.0, precision="float64", **changes
+    )
+
+
 def test_the_objective_gradient_matches_finite_differences():
     """float64, 6 vehicles, 0.2 s under SE(3) held at 500 Hz: the reverse-mode gradient of the
     mean cost with respect to every log-gain equals central differences (rtol 1e-5)."""
-    study = default_study().replace(
-        n=6,
-        seed=2,
-        duration=0.4,
-        dt=0.002,
-        hold=0.1,
-        controller_rate=500.0,
-        precision="float64",
-    )
+    study = _short_study(n=6, seed=2)
     config = tune_config({"envelope": 0.05}, "se3")  # the softened branch is exercised too
     coords = coordinates(study, config)
     objective = make_objective(study, config, steps=100)
@@ -223,16 +222,7 @@ def test_a_batch_gradient_summed_over_blocks_is_the_whole_batchs():
     mean cost and gradient of the 10 flown at once, to rounding (float64)."""
     from jaxquad.tuning.run import BlockedGradient
 
-    study = default_study().replace(
-        n=10,
-        seed=5,
-        duration=0.4,
-        dt=0.002,
-        hold=0.1,
-        controller="pd",
-        controller_rate=500.0,
-        precision="float64",
-    )
+    study = _short_study(n=10, seed=5, controller="pd")
     config = tune_config({}, "pd")
     objective = make_objective(study, config, steps=60)
     inputs = input_arrays(study, sample_vehicles(study))

@@ -54,6 +54,7 @@ def block_rollout(
     state = jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), state0)
     if commands is not None:
         commands = jnp.moveaxis(jnp.asarray(commands), 0, -1)  # (T, R, N)
+    interpret = not derivative and rule == "recompute"  # vehicles-last for forward code only
     if policy is not None:
         dtype = state0.pos.dtype
         policy = BatchLastPolicy.of(
@@ -62,7 +63,7 @@ def block_rollout(
             jnp.asarray(t0, dtype),
             jnp.asarray(dt, dtype),
             policy_batched or None,
-            interpret=not derivative and rule == "recompute",  # forward code only
+            interpret=interpret,
         )
     out = scan_rollout(
         to_batch_last(params),
@@ -71,7 +72,7 @@ def block_rollout(
         policy,
         dt,
         t0,
-        None if wind is None else BatchLastWind.of(wind, not derivative and rule == "recompute"),
+        None if wind is None else BatchLastWind.of(wind, interpret),
         method=method,
         save=save,
         steps=steps,

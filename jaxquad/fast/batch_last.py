@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.extend.core import Literal
 
-__all__ = ["Unsupported", "evaluate", "batch_last_call"]
+__all__ = ["Unsupported", "evaluate", "batch_last_call", "batch_last_or_none"]
 
 
 class Unsupported(Exception):
@@ -230,3 +230,14 @@ def batch_last_call(
             raise Unsupported("an output expected the same for every vehicle is per vehicle")
         final.append(_widen(x, b, s, n) if w else x)
     return jax.tree.unflatten(out_tree, final)
+
+
+def batch_last_or_none(
+    fn: Callable[..., Any], args: Any, batched: Any, out_batched: Any, n: int
+) -> Any:
+    """`batch_last_call`, or None where it cannot evaluate fn (a primitive without a rule, or
+    any other failure): the caller then runs `jax.vmap`, which raises a user's own error."""
+    try:
+        return batch_last_call(fn, args, batched, out_batched, n)
+    except Exception:  # noqa: BLE001  (Unsupported, or anything else: vmap decides)
+        return None

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 from jax.extend.core import Literal
 
 from jaxquad._pytree import pytree_dataclass, static_field
-from jaxquad.fast.batch_last import Unsupported, batch_last_call
+from jaxquad.fast.batch_last import batch_last_or_none
 from jaxquad.multirotor.policy import Policy
 from jaxquad.wind import batched_leaves
 
@@ -119,10 +119,13 @@ class BatchLastPolicy(Policy):
             ],
         )
 
-    def _policy_axes(self):
+    def _policy_flags(self):
+        """For each leaf of the policy, whether it carries the vehicles (a pytree of bools)."""
         tree = jax.tree.structure(self.policy)
-        flags = self.batched or (False,) * tree.num_leaves
-        return jax.tree.unflatten(tree, [-1 if b else None for b in flags])
+        return jax.tree.unflatten(tree, list(self.batched or (False,) * tree.num_leaves))
+
+    def _policy_axes(self):
+        return jax.tree.map(lambda b: -1 if b else None, self._policy_flags())
 
     def _axes(self, memory):
         flat, tree = jax.tree.flatten(memory)
@@ -138,24 +141,16 @@ class BatchLastPolicy(Policy):
         )(self.policy, state0)
 
     def _vehicles_last(self, one, memory, state, out_batched):
-        """one(policy, memory, state) by `batch_last_call`, or None where it has no rule."""
+        """one(policy, memory, state) by `batch_last_or_none` (None: use vmap)."""
         if not self.interpret:
             return None
         flags = (
-            jax.tree.unflatten(
-                jax.tree.structure(self.policy),
-                list(self.batched or (False,) * len(jax.tree.leaves(self.policy))),
-            ),
+            self._policy_flags(),
             self._memory_flags(memory),
             jax.tree.map(lambda _: True, state),
         )
         n = jax.tree.leaves(state)[0].shape[-1]
-        try:
-            return batch_last_call(one, (self.policy, memory, state), flags, out_batched, n)
-        except Unsupported:
-            return None
-        except Exception:  # noqa: BLE001  (vmap then runs it, and raises a user's own error)
-            return None
+        return batch_last_or_none(one, (self.policy, memory, state), flags, out_batched, n)
 
     def update(self, memory, t, state, dt):
         def one(p, m, s):
@@ -251,12 +246,10 @@ class BatchLastWind:
                 jax.tree.map(lambda _: memory_axis is not None, memory),
                 True,
             )
-            try:
-                return batch_last_call(
-                    lambda w, m, p: w(m, t, p), (self.wind, memory, pos), flags, True, pos.shape[-1]
-                )
-            except Exception:  # noqa: BLE001  (Unsupported, or anything else: vmap decides)
-                pass
+            args = (self.wind, memory, pos)
+            out = batch_last_or_none(lambda w, m, p: w(m, t, p), args, flags, True, pos.shape[-1])
+            if out is not None:
+                return out
         return jax.vmap(
             lambda w, m, p: w(m, t, p), in_axes=(self._axes(), memory_axis, -1), out_axes=-1
         )(self.wind, memory, pos)
