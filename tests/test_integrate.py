@@ -530,6 +530,29 @@ def test_derivative_strategy_is_an_option_and_auto_finds_closed_over_values():
             )
 
 
+def test_an_eager_call_does_not_trace_its_policy_again():
+    """Outside every transformation a policy cannot close over traced values, so a repeated
+    eager call goes straight to the compiled rollout (tracing the policy on every call cost
+    a closed-loop call tens of milliseconds); under jit the policy is traced with the rest."""
+    p = jq.preset("seed004")
+    s0 = jq.hover_state(p)
+    hover = jq.make_pd_hover(p)
+    traced = []
+
+    def fn(t, s):
+        traced.append(1)
+        return hover(hover.init(s, t), t, s)
+
+    batch = jax.tree.map(lambda x: jnp.stack([x, x]), s0)
+    for run, state in ((jq.rollout, s0), (jq.batch_rollout, batch)):
+        run(p, state, fn, 1e-3, steps=4)
+        before = len(traced)
+        out = run(p, state, fn, 1e-3, steps=4)
+        assert len(traced) == before, run.__name__
+        assert bool(jnp.all(jnp.isfinite(out.pos)))
+    assert derivative_rule("auto", jq.as_policy(fn), s0, 0.0, 1e-3, batched=False) == "recompute"
+
+
 def test_unstack_splits_and_indexes_to_the_same_values_and_gradients():
     from jaxquad.fast.components import split_components, splitting_components
     from jaxquad.multirotor.state import quat_to_matrix

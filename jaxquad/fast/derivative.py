@@ -35,7 +35,8 @@ def derivative_rule(
     """The derivative strategy of a rollout: "recompute" (jaxquad's rule, see `rollout`) or
     "direct"; "auto" is "direct" only for a policy (or a wind function) that closes over
     traced values (which a custom rule cannot see), found by tracing it once for one
-    vehicle."""
+    vehicle. Outside every JAX transformation there are no traced values to close over, and
+    the trace is skipped (it cost an eager closed-loop call tens of milliseconds)."""
     if derivative not in DERIVATIVES:
         raise ValueError(f"derivative must be one of {', '.join(DERIVATIVES)}, got {derivative!r}")
     field = wind if isinstance(wind, WindField) else None
@@ -43,6 +44,8 @@ def derivative_rule(
         return "recompute" if derivative == "auto" else derivative
     if derivative == "direct":
         return derivative
+    if _eager():
+        return "recompute"
     one = jax.tree.map(lambda x: x[0], state0) if batched else state0
     if any(policy_batched):  # one vehicle's policy
         leaves, tree = jax.tree.flatten(policy)
@@ -67,6 +70,15 @@ def derivative_rule(
             "cannot see; use derivative='auto' or 'direct', or hold them as Policy pytree leaves"
         )
     return "direct" if hoisted else "recompute"
+
+
+def _eager() -> bool:
+    """Whether no JAX transformation (jit, grad, vmap, ...) is tracing the caller."""
+    try:
+        from jax._src.core import trace_state_clean
+    except ImportError:  # JAX moved it: always trace (correct, slower)
+        return False
+    return bool(trace_state_clean())
 
 
 # Scalar leaves that the force model applies only to per-rotor arrays ((R, ...): rotor
