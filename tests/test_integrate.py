@@ -696,6 +696,19 @@ out["eager_sharded"] = len(eager.pos.sharding.device_set)
 with jax.set_mesh(mesh):
     ctx = jax.jit(lambda b, s, c: jq.batch_rollout(b, s, c, 2e-3, save="final"))(batch, s0, w)
 out["context_gap"] = gap(one, ctx)
+# A plain jax.jit of placed inputs, no mesh named: split as the inputs are (XLA's partitioner
+# alone would gather the batch on each device), for Auto axes and for Explicit ones.
+plain = jax.jit(lambda b, s, c: jq.batch_rollout(b, s, c, 2e-3, save="final"))
+explicit = jax.make_mesh((2,), ("v",), axis_types=(jax.sharding.AxisType.Explicit,))
+for name, m in (("jit_auto", mesh), ("jit_explicit", explicit)):
+    args = (batch, jax.device_put(s0, NamedSharding(m, P("v"))),
+            jax.device_put(w, NamedSharding(m, P("v"))))
+    out[name + "_gap"] = gap(one, plain(*args))
+    out[name + "_split"] = plain.lower(*args).as_text().count("manual_computation")
+out["jit_unplaced_split"] = plain.lower(batch, s0, w).as_text().count("manual_computation")
+# jax.make_mesh's default (Explicit axes) as mesh=, inputs not placed: resharded to the split.
+out["mesh_explicit_gap"] = gap(one, jq.batch_rollout(batch, s0, w, 2e-3, save="final",
+                                                     mesh=explicit))
 # Each vehicle flies on its own sensor noise: the policy's keys are split with the vehicles.
 policy = jq.sensors.measured(jq.sample_and_hold(jq.make_se3(p), 250.0), 4, vehicles=n)
 closed = jq.batch_rollout(batch, s0, policy, 2e-3, steps=steps, save=20)
@@ -728,8 +741,9 @@ print(json.dumps(out))
 @pytest.mark.slow
 @pytest.mark.multiprocess
 def test_batch_rollout_over_several_devices_matches_one_device():
-    """On 2 CPU devices, `mesh=`, a `jax.set_mesh` context and an eager state0 placed with a
-    NamedSharding split the vehicles over both devices (outputs sharded), with the states of
+    """On 2 CPU devices, `mesh=`, a `jax.set_mesh` context, an eager state0 placed with a
+    NamedSharding and a plain jit of placed inputs (Auto or Explicit mesh axes) split the
+    vehicles over both devices (outputs sharded), with the states of
     one device to rounding, open loop, closed loop on sensor noise of each vehicle's own key,
     in turbulence (each vehicle's field from its own key), and gradients to rounding; a batch
     that does not split evenly is refused with a message."""
@@ -740,6 +754,10 @@ def test_batch_rollout_over_several_devices_matches_one_device():
     assert out["mesh_sharded"] == 2 and out["eager_sharded"] == 2
     for key in ("mesh_gap", "eager_gap", "context_gap", "closed_gap", "wind_gap"):
         assert out[key] < 1e-12, (key, out[key])
+    assert out["mesh_explicit_gap"] < 1e-12
+    for key in ("jit_auto", "jit_explicit"):
+        assert out[key + "_gap"] < 1e-12 and out[key + "_split"] >= 1, (key, out)
+    assert out["jit_unplaced_split"] == 0
     assert out["moved"] > 1e-3  # the closed loop did something
     assert out["wind_moved"] > 1e-4  # each vehicle's turbulence, the same on both devices
     assert out["grad_scale"] > 0 and out["grad_rel"] < 1e-10

@@ -19,7 +19,10 @@ Array = jax.Array
 def batch_mesh(mesh: Any, state0: Any) -> tuple[Any, tuple[str, ...]] | None:
     """(mesh, axis names) to split the vehicles over, or None for one device: the `mesh`
     argument (all its axes), else the mesh in context (`jax.set_mesh`), else the mesh and
-    axes that split the first axis of an eager `state0`'s `NamedSharding`."""
+    axes that split the first axis of `state0`'s `NamedSharding`: an eager array's, or under
+    `jax.jit` the sharding of its traced inputs (an explicit axis split names its axes; a
+    mesh of `Auto` axes, whose split XLA chooses, splits the vehicles over all its axes when
+    they divide evenly)."""
     if mesh is not None:
         if not isinstance(mesh, (jax.sharding.Mesh, jax.sharding.AbstractMesh)):
             raise TypeError(f"mesh must be a jax.sharding.Mesh, got {type(mesh).__name__}")
@@ -28,9 +31,15 @@ def batch_mesh(mesh: Any, state0: Any) -> tuple[Any, tuple[str, ...]] | None:
     if not context.empty and context.size > 1:
         return context, tuple(context.axis_names)
     leaf = jax.tree.leaves(state0)[0]
+    if isinstance(leaf, jax.core.Tracer):
+        return _traced_mesh(leaf)
     sharding = getattr(leaf, "sharding", None)
-    if isinstance(leaf, jax.core.Tracer) or not isinstance(sharding, jax.sharding.NamedSharding):
+    if not isinstance(sharding, jax.sharding.NamedSharding):
         return None
+    return _first_axis_split(sharding)
+
+
+def _first_axis_split(sharding: Any) -> tuple[Any, tuple[str, ...]] | None:
     first = sharding.spec[0] if len(sharding.spec) else None
     if first is None or sharding.mesh.size == 1:
         return None
@@ -38,6 +47,24 @@ def batch_mesh(mesh: Any, state0: Any) -> tuple[Any, tuple[str, ...]] | None:
     if int(np.prod([sharding.mesh.shape[a] for a in axes])) == 1:
         return None
     return sharding.mesh, axes
+
+
+def _traced_mesh(leaf: Any) -> tuple[Any, tuple[str, ...]] | None:
+    # Without this, XLA's partitioner would gather the batch on every device: it cannot
+    # split the loop over blocks of vehicles (benchmarks/RESULTS.md).
+    sharding = getattr(jax.typeof(leaf), "sharding", None)
+    if not isinstance(sharding, jax.sharding.NamedSharding):
+        return None
+    mesh = sharding.mesh
+    if mesh.empty or mesh.size == 1:
+        return None
+    split = _first_axis_split(sharding)
+    if split is not None:
+        return split
+    auto = jax.sharding.AxisType.Auto
+    if not all(t == auto for t in mesh.axis_types) or leaf.shape[0] % mesh.size:
+        return None
+    return mesh, tuple(mesh.axis_names)
 
 
 def over_devices(run, mesh, axes, params, state0, commands, policy, wind=None, policy_batched=()):
@@ -83,10 +110,21 @@ def over_devices(run, mesh, axes, params, state0, commands, policy, wind=None, p
         run, mesh=mesh, in_specs=in_specs, out_specs=split, axis_names=set(axes), check_vma=False
     )
 
+    explicit = any(t == jax.sharding.AxisType.Explicit for t in mesh.axis_types)
+
     def call(params, state0, commands, policy, dt, t0, wind=None):
         dtype = state0.pos.dtype
-        return sharded(
-            params, state0, commands, policy, jnp.asarray(dt, dtype), jnp.asarray(t0, dtype), wind
-        )
+        args = (params, state0, commands, policy, jnp.asarray(dt, dtype), jnp.asarray(t0, dtype))
+        args = (*args, wind)
+        if explicit:  # shard_map takes inputs of Explicit axes only as its specs say
+            args = jax.tree.map(
+                lambda spec, sub: jax.tree.map(
+                    lambda x: jax.reshard(x, jax.sharding.NamedSharding(mesh, spec)), sub
+                ),
+                in_specs,
+                args,
+                is_leaf=lambda x: isinstance(x, PartitionSpec),
+            )
+        return sharded(*args)
 
     return call

@@ -252,8 +252,10 @@ def batch_rollout(
     of the mesh's devices (`jax.shard_map` over the batch axis; N must be a multiple of the
     mesh's size) and each device runs its share as one device would. Without it, a
     `jax.sharding.Mesh` set with `jax.set_mesh` is used, and so is the mesh of a `state0`
-    placed with a `NamedSharding` whose first axis is split (an eager call). Results equal
-    one device's to rounding (each device's blocks hold fewer vehicles).
+    placed with a `NamedSharding` whose first axis is split, eager or traced by your own
+    `jax.jit` (a traced input on a mesh of `Auto` axes splits the vehicles over all of them
+    when N divides evenly). Results equal one device's to rounding (each device's blocks hold
+    fewer vehicles).
     """
     policy, cmd, steps = _policy_or_commands("batch_rollout", commands, steps, save, time_axis=1)
     air = for_step(as_wind(wind), dt)
