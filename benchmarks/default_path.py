@@ -17,7 +17,9 @@ median of several runs; M vehicle-steps/s. Each jaxquad case is also compiled wi
   crazyflow's gradient of the same loss with respect to its parameters;
 - the batch over 2 CPU devices (a child with ``--xla_force_host_platform_device_count=2``):
   one device, and inputs placed with a NamedSharding given to ``batch_rollout(...,
-  mesh=mesh)`` and to a plain `jax.jit` that follows their sharding;
+  mesh=mesh)`` and to a plain `jax.jit` (which splits the vehicles as the inputs are);
+- the crazyflie open loop and SE(3) held as plain calls (``jq.batch_rollout(...)`` with no jit
+  of the caller's: jaxquad's own jit; the first call compiles);
 - the README Quickstart's sweep (``jaxquad sweep --n 10000 --duration 5 --seed 0``): its
   run.json.
 
@@ -64,6 +66,21 @@ def measure(name, fn, args, vehicle_steps, repeats=REPEATS, also_options=True, o
     print(name, out[name], file=sys.stderr, flush=True)
 
 
+def measure_call(name, call, vehicle_steps, repeats=REPEATS):
+    # A plain call as a user types it (no jit of the caller's): jaxquad's own jit, whose
+    # first call compiles; then the median of the repeated calls, dispatch included.
+    start = time.perf_counter()
+    jax.block_until_ready(call())
+    first_s = time.perf_counter() - start
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(call())
+        times.append(time.perf_counter() - t)
+    out[name] = {"rate": vehicle_steps / statistics.median(times) / 1e6, "compile_s": first_s}
+    print(name, out[name], file=sys.stderr, flush=True)
+
+
 def batch(params, n, key=2):
     s0 = jax.tree.map(lambda v: jnp.broadcast_to(v, (n,) + v.shape), jq.hover_state(params))
     omega = 2.0 * jax.random.normal(jax.random.key(key), (n, 3), jnp.float32)
@@ -93,6 +110,10 @@ del wh
 se3 = control.sample_and_hold(control.make_controller("se3", cf), 500.0)
 measure("crazyflie_se3_500hz",
         lambda s: jq.batch_rollout(cf, s, se3, 2e-3, steps=1000, save="final"), (s0,), n * 1000)
+measure_call("crazyflie_open_call", lambda: jq.batch_rollout(cf, s0, w, 2e-3, save="final"),
+             n * 1000)
+measure_call("crazyflie_se3_500hz_call",
+             lambda: jq.batch_rollout(cf, s0, se3, 2e-3, steps=1000, save="final"), n * 1000)
 per_vehicle = seed.replace(mass=jnp.full((n,), seed.mass))
 sg = batch(seed, n)
 wg = jnp.full((n, 500, 4), float(jq.hover_speed(seed)) * 1.01, jnp.float32)
@@ -236,6 +257,14 @@ def main(argv: list[str] | None = None) -> None:
             f"| {label} | **{rate(d, key):.2f}** ({d[key]['compile_s']:.2f}) | "
             f"{rate(d, opt):.2f} ({d[opt]['compile_s']:.2f}) | "
             f"{rate(o, key):.2f} ({rate(d, key) / rate(o, key):.2f}x) | {p} |"
+        )
+    for key, label in (
+        ("crazyflie_open_call", "crazyflie open loop, plain call (first call s)"),
+        ("crazyflie_se3_500hz_call", "crazyflie SE(3) held, plain call (first call s)"),
+    ):
+        lines.append(
+            f"| {label} | **{rate(d, key):.2f}** ({d[key]['compile_s']:.2f}) | | "
+            f"{rate(o, key):.2f} ({rate(d, key) / rate(o, key):.2f}x) | |"
         )
     dev = res["devices"]
     for n in (1000, 10000):
