@@ -9,7 +9,7 @@ import pytest
 from helpers import child_json
 
 import jaxquad as jq
-from jaxquad.fast import forward_chunk
+from jaxquad.fast import DERIVATIVE_CHUNK, forward_chunk
 
 
 @pytest.mark.slow
@@ -91,6 +91,30 @@ def test_xla_flags_compile_each_blocks_step_loop_into_one_kernel(tmp_path):
     assert float(np.max(np.abs(got[2][:, :3]))) > 1e-2  # the vehicles turned (quat x, y, z)
     for a, b in zip(got, ref, strict=True):
         np.testing.assert_allclose(a, b, rtol=2e-5, atol=2e-5)
+
+
+@pytest.mark.slow
+def test_gradient_of_a_wide_batch_keeps_each_reverse_step_loop_one_kernel():
+    """Derivatives run in blocks of DERIVATIVE_CHUNK vehicles, so the reverse step loop of a
+    1024-vehicle gradient of the crazyflie (rotor drag, motor lag, saturation; RK4) is one
+    kernel as that of a single block is: every loop tagged xla_cpu_small_call for one block
+    is tagged for many (plus the loop over the blocks). Blocks of 1024 crossed XLA's
+    small-loop threshold and ran kernel by kernel, 3-5x slower."""
+    p = jq.preset("crazyflie", dtype=jnp.float32)
+
+    def small_calls(n):
+        s0 = jax.tree.map(lambda v: jnp.broadcast_to(v, (n,) + v.shape), jq.hover_state(p))
+        w = jnp.full((n, 10, 4), float(jq.hover_speed(p)), jnp.float32)
+
+        def loss(q):
+            return jnp.sum(jq.batch_rollout(q, s0, w, 2e-3, save="final").pos ** 2)
+
+        text = jax.jit(jax.grad(loss)).lower(p).compile().as_text()
+        return text.count('xla_cpu_small_call="true"')
+
+    one = small_calls(DERIVATIVE_CHUNK)
+    assert one >= 2  # the forward and the reverse step loops
+    assert small_calls(1024) >= one + 1
 
 
 _THRESHOLD_2M = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=2097152"

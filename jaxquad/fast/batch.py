@@ -107,9 +107,12 @@ def _per_vehicle(tree, flags):
     return picked, rebuild
 
 
-# Reverse mode prefers wide blocks (benchmarks/RESULTS.md), and storing each step's state
-# costs the same memory whatever the blocks, so derivatives run in blocks of at least this.
-DERIVATIVE_CHUNK = 4096
+# Derivatives run in blocks of this many vehicles (or the forward block, if larger): the
+# reverse step loop of a block this wide stays under XLA's small-loop threshold (one kernel)
+# for every preset with every term on, in float64 too; wider blocks crossed it and ran
+# kernel by kernel (the crazyflie's gradient at N = 1000, any at N = 4096: 3-5x slower),
+# and narrower ones were no faster (benchmarks/RESULTS.md).
+DERIVATIVE_CHUNK = 128
 
 
 @functools.partial(

@@ -235,8 +235,9 @@ def batch_rollout(
     jaxquad`` arranges, `DEFAULT_CHUNK` (256) otherwise). Results do not depend on `chunk`
     beyond rounding (the compiled code differs with the block's size; to reproduce results to
     the last bit, keep the block size). Derivatives (reverse and forward mode) run in blocks of
-    at least `DERIVATIVE_CHUNK` vehicles, which reverse mode prefers, with the steps recomputed
-    from the stored state of each step; under differentiation the primal values are those of the
+    `DERIVATIVE_CHUNK` (128) vehicles, or of `chunk` if larger (one block for None), whose
+    reverse step loop XLA then compiles into one kernel, with the steps recomputed from the
+    stored state of each step; under differentiation the primal values are those of the
     derivative blocks (equal to the forward blocks' to rounding).
 
     `derivative` is that of `rollout` ("auto", "recompute" or "direct"). `wind` is that of
