@@ -14,7 +14,8 @@ median of several runs; M vehicle-steps/s. Each jaxquad case is also compiled wi
 - the crazyflie preset under SE(3) sampled and held at 500 Hz, dt 2 ms, 1000 steps, against
   crazyflow's attitude mode at 500 Hz (its own controller);
 - the gradient of a 500-step loss over 1000 seed004 vehicles with per-vehicle mass, against
-  crazyflow's gradient of the same loss with respect to its parameters;
+  crazyflow's gradient of the same loss with respect to its parameters; the same for the
+  crazyflie preset (dt 2 ms);
 - the batch over 2 CPU devices (a child with ``--xla_force_host_platform_device_count=2``):
   one device, and inputs placed with a NamedSharding given to ``batch_rollout(...,
   mesh=mesh)`` and to a plain `jax.jit` (which splits the vehicles as the inputs are);
@@ -125,6 +126,17 @@ def loss(p, s, c):
 
 
 measure("gradient", jax.value_and_grad(loss), (per_vehicle, sg, wg), n * 500, repeats=3)
+cf_per_vehicle = cf.replace(mass=jnp.full((n,), cf.mass))
+wcg = jnp.full((n, 500, 4), float(jq.hover_speed(cf)) * 1.01, jnp.float32)
+
+
+def cf_loss(p, s, c):
+    f = jq.batch_rollout(p, s, c, 2e-3, save="final")
+    return jnp.sum(f.pos ** 2) + jnp.sum(f.omega ** 2)
+
+
+measure("gradient_crazyflie", jax.value_and_grad(cf_loss), (cf_per_vehicle, s0, wcg), n * 500,
+        repeats=3, also_options=False)
 
 try:
     sys.path.insert(0, sys.argv[3])  # benchmarks/
@@ -259,6 +271,7 @@ def main(argv: list[str] | None = None) -> None:
             f"{rate(o, key):.2f} ({rate(d, key) / rate(o, key):.2f}x) | {p} |"
         )
     for key, label in (
+        ("gradient_crazyflie", "gradient, crazyflie preset, 1000 x 500 steps, dt 2 ms"),
         ("crazyflie_open_call", "crazyflie open loop, plain call (first call s)"),
         ("crazyflie_se3_500hz_call", "crazyflie SE(3) held, plain call (first call s)"),
     ):
