@@ -5,7 +5,8 @@ the same run.
 Each mode runs in a child process of its own (XLA reads its flags once per process). RK4,
 float32, N = 1000 unless said; compiled apart from the timed runs, `block_until_ready`, the
 median of several runs; M vehicle-steps/s. Each jaxquad case is also compiled with
-``compiler_options=jaxquad.COMPILER_OPTIONS``, as jaxquad's own programs (the sweep) are.
+``compiler_options=jaxquad.COMPILER_OPTIONS``, as jaxquad's own programs (the sweep) are, and
+the two programs' timed runs alternate.
 
 - seed004 (motor lag), open loop, dt 1 ms, 1000 steps; also N = 2000 and N = 100 000;
 - the crazyflie preset (motor lag, rotor drag, saturation), open loop, dt 2 ms, 1000 steps,
@@ -48,23 +49,28 @@ REPEATS = int(sys.argv[2])
 out = {"xla_flags": __import__("os").environ.get("XLA_FLAGS", "")}
 
 
-def measure(name, fn, args, vehicle_steps, repeats=REPEATS, also_options=True, options=None):
+def measure(name, fn, args, vehicle_steps, repeats=REPEATS, also_options=True):
     # fn jitted as a user does (jax.jit(fn)) and, with also_options, also with
-    # compiler_options=jq.COMPILER_OPTIONS (as jaxquad's own programs are), as name_options.
+    # compiler_options=jq.COMPILER_OPTIONS (as jaxquad's own programs are), as name_options;
+    # the two compiled programs' timed runs alternate, so neither gets the quieter minutes.
+    variants = {name: None}
     if also_options:
-        measure(name + "_options", fn, args, vehicle_steps, repeats, False, jq.COMPILER_OPTIONS)
-    start = time.perf_counter()
-    jitted = jax.jit(fn, compiler_options=options)
-    compiled = jitted.lower(*args).compile()
-    compile_s = time.perf_counter() - start
-    jax.block_until_ready(compiled(*args))
-    times = []
+        variants[name + "_options"] = dict(jq.COMPILER_OPTIONS)
+    compiled, times = {}, {}
+    for key, options in variants.items():
+        start = time.perf_counter()
+        compiled[key] = jax.jit(fn, compiler_options=options).lower(*args).compile()
+        out[key] = {"compile_s": time.perf_counter() - start}
+        jax.block_until_ready(compiled[key](*args))
+        times[key] = []
     for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - t)
-    out[name] = {"rate": vehicle_steps / statistics.median(times) / 1e6, "compile_s": compile_s}
-    print(name, out[name], file=sys.stderr, flush=True)
+        for key in variants:
+            t = time.perf_counter()
+            jax.block_until_ready(compiled[key](*args))
+            times[key].append(time.perf_counter() - t)
+    for key in variants:
+        out[key]["rate"] = vehicle_steps / statistics.median(times[key]) / 1e6
+        print(key, out[key], file=sys.stderr, flush=True)
 
 
 def measure_call(name, call, vehicle_steps, repeats=REPEATS):
