@@ -23,7 +23,7 @@ the two programs' timed runs alternate.
 - the crazyflie open loop and SE(3) held as plain calls (``jq.batch_rollout(...)`` with no jit
   of the caller's: jaxquad's own jit; the first call compiles);
 - the README Quickstart's sweep (``jaxquad sweep --n 10000 --duration 5 --seed 0``): its
-  run.json.
+  run.json, on an empty compilation cache and again with the program cached.
 
     python benchmarks/default_path.py [--repeats 5] [--json benchmarks/results-default-path.json]
 """
@@ -216,17 +216,27 @@ def _child(code: str, mode: str, repeats: int, devices: int | None = None) -> di
 
 
 def _sweep(mode: str) -> dict:
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAXQUAD_XLA_FLAGS")}
+    """The Quickstart's sweep run twice on an empty compilation cache of its own: the first run
+    compiles (a new user's), the second loads the program from the cache (warm_*)."""
+    drop = ("XLA_FLAGS", "JAXQUAD_XLA_FLAGS", "JAXQUAD_CACHE", "JAX_COMPILATION_CACHE_DIR")
+    env = {k: v for k, v in os.environ.items() if k not in drop}
     if mode == "off":
         env["JAXQUAD_XLA_FLAGS"] = "0"
     jaxquad = Path(sys.executable).with_name("jaxquad")
+    out = {}
     with tempfile.TemporaryDirectory() as tmp:
+        env["XDG_CACHE_HOME"] = f"{tmp}/cache"
         argv = [str(jaxquad), "sweep", "--n", "10000", "--duration", "5", "--seed", "0"]
-        start = time.perf_counter()
-        subprocess.run([*argv, "--out", f"{tmp}/s"], env=env, check=True, capture_output=True)
-        wall = time.perf_counter() - start
-        run = json.loads(Path(f"{tmp}/s/run.json").read_text())
-    return {"wall_s": wall, **{k: run.get(k) for k in ("vehicle_steps_per_s", "compile_s")}}
+        for prefix, folder in (("", "s"), ("warm_", "w")):
+            start = time.perf_counter()
+            subprocess.run(
+                [*argv, "--out", f"{tmp}/{folder}"], env=env, check=True, capture_output=True
+            )
+            out[prefix + "wall_s"] = time.perf_counter() - start
+            run = json.loads(Path(f"{tmp}/{folder}/run.json").read_text())
+            for key in ("vehicle_steps_per_s", "compile_s"):
+                out[prefix + key] = run.get(key)
+    return out
 
 
 def _cpu() -> str:
@@ -299,6 +309,11 @@ def main(argv: list[str] | None = None) -> None:
         f"| Quickstart sweep (run.json; compile s) | {sd['vehicle_steps_per_s'] / 1e6:.2f} "
         f"({sd['compile_s']:.2f}) | (its own) | {so['vehicle_steps_per_s'] / 1e6:.2f} "
         f"({so['compile_s']:.2f}) | |"
+    )
+    lines.append(
+        f"| Quickstart sweep again, compiled program from the cache (compile s; wall s first / "
+        f"again) | {sd['warm_vehicle_steps_per_s'] / 1e6:.2f} ({sd['warm_compile_s']:.2f}; "
+        f"{sd['wall_s']:.1f} / {sd['warm_wall_s']:.1f}) | | | |"
     )
     lines.append(f"\nCPU: {res['cpu']}, {res['cores']} cores; {res['date']}")
     print("\n".join(lines))

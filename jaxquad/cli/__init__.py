@@ -7,8 +7,10 @@ culprit and exit status 2; nothing is guessed.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import NoReturn
 
 from jaxquad.cli.simulate import EXIT_DIVERGED  # noqa: F401
@@ -86,12 +88,49 @@ def _cmd_presets(args: argparse.Namespace) -> int:
     return 0
 
 
+CACHE_OPT_OUT = "JAXQUAD_CACHE"  # "0" (or "off", "false", "no"): no persistent cache
+
+
+def cache_dir() -> Path:
+    """Where the command line keeps XLA's compiled programs between runs."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "jaxquad" / "xla"
+
+
+def _use_persistent_cache(command: str) -> None:
+    """Keep compiled programs on disk between runs (JAX's persistent compilation cache), so a
+    second sweep, tune or identify of the same physics skips its compile: a sweep's program
+    depends on the study's physics only, not on n, the seed, the spreads or the gains.
+
+    Not for `bench` (it times compiles), not with JAXQUAD_CACHE=0, and not where a cache is
+    set already (JAX_COMPILATION_CACHE_DIR, or jax.config in the same process): yours wins.
+    """
+    if command == "bench" or os.environ.get(CACHE_OPT_OUT, "").strip().lower() in {
+        "0",
+        "off",
+        "false",
+        "no",
+    }:
+        return
+    import jax
+
+    if jax.config.jax_compilation_cache_dir:
+        return
+    path = cache_dir()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:  # no writable cache folder: compile as without a cache
+        return
+    jax.config.update("jax_compilation_cache_dir", str(path))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `jaxquad` command; returns the exit status."""
     parser = _build_parser()
     args = None
     try:
         args = parser.parse_args(argv)
+        _use_persistent_cache(args.command)
         return args.func(args)
     except UserError as exc:
         message = " ".join(str(exc).split())
