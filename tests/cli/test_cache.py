@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from helpers import small_study
 
-from jaxquad.cli import cache_dir
+from jaxquad.cli import _use_persistent_cache, cache_dir
 
 
 def _env(tmp_path, **extra):
@@ -45,30 +45,50 @@ def test_a_second_sweep_loads_its_compiled_flight_and_gives_the_same_vehicles(tm
     assert "cache hit for 'jit_flight'" not in first
     stored = _entries(tmp_path)
     assert stored  # written under $XDG_CACHE_HOME/jaxquad/xla
-    # Another seed and another n draw other vehicles but fly the same compiled program.
-    other = small_study(tmp_path, n=30, seed=11)
-    second = _sweep(tmp_path, other, "b", _env(tmp_path))
+    # Another n: the same compiled program (one block of 64 either way), the first 30 of the
+    # same vehicles, bit for bit.
+    second = _sweep(tmp_path, small_study(tmp_path, n=30), "b", _env(tmp_path))
     # every device's flight came from the cache (one hit per program it built)
     hits = second.count("Persistent compilation cache hit for 'jit_flight'")
     assert hits >= 1 and hits == second.count("Finished XLA compilation of jit(flight)")
     assert _entries(tmp_path) == stored
-    # The same study again from the cache: the same vehicles, bit for bit.
-    _sweep(tmp_path, config, "c", _env(tmp_path))
-    a, c = np.load(tmp_path / "a" / "vehicles.npz"), np.load(tmp_path / "c" / "vehicles.npz")
-    assert sorted(a.files) == sorted(c.files)
+    a, b = np.load(tmp_path / "a" / "vehicles.npz"), np.load(tmp_path / "b" / "vehicles.npz")
+    assert sorted(a.files) == sorted(b.files)
     for key in a.files:
-        np.testing.assert_array_equal(a[key], c[key], err_msg=key)
+        np.testing.assert_array_equal(a[key][:30], b[key], err_msg=key)
 
 
-@pytest.mark.multiprocess
-def test_the_cache_is_left_alone_when_opted_out_or_set_by_the_user(tmp_path):
-    config = small_study(tmp_path, n=20)
-    _sweep(tmp_path, config, "off", _env(tmp_path, JAXQUAD_CACHE="0"))
-    assert _entries(tmp_path) == []
-    own = tmp_path / "own-cache"
-    _sweep(tmp_path, config, "own", _env(tmp_path, JAX_COMPILATION_CACHE_DIR=str(own)))
-    assert _entries(tmp_path) == []
-    assert list(own.glob("jit_flight-*"))
+@pytest.fixture
+def no_cache_set():
+    """JAX with no persistent cache configured, as a user's process starts (the suite sets
+    its own; restored afterwards). Nothing compiles in between."""
+    import jax
+
+    before = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", None)
+    yield jax
+    jax.config.update("jax_compilation_cache_dir", before)
+
+
+def test_the_cache_is_left_alone_when_opted_out_or_set_by_the_user(
+    no_cache_set, monkeypatch, tmp_path
+):
+    jax = no_cache_set
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    for value in ("0", "off", "no"):
+        monkeypatch.setenv("JAXQUAD_CACHE", value)
+        _use_persistent_cache("sweep")
+        assert jax.config.jax_compilation_cache_dir is None
+    monkeypatch.delenv("JAXQUAD_CACHE")
+    _use_persistent_cache("bench")  # it times compiles
+    assert jax.config.jax_compilation_cache_dir is None
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path / "own"))
+    _use_persistent_cache("sweep")
+    assert jax.config.jax_compilation_cache_dir == str(tmp_path / "own")
+    jax.config.update("jax_compilation_cache_dir", None)
+    _use_persistent_cache("tune")
+    assert jax.config.jax_compilation_cache_dir == str(tmp_path / "jaxquad" / "xla")
+    assert (tmp_path / "jaxquad" / "xla").is_dir()
 
 
 def test_the_cache_lives_under_xdg_cache_home(monkeypatch, tmp_path):
