@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import re
 import statistics
 import subprocess
@@ -107,15 +106,10 @@ def main() -> None:
     parser.add_argument("--cases", default="sweep,tune")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
-    cpu = next(
-        (
-            line.split(":", 1)[1].strip()
-            for line in open("/proc/cpuinfo")
-            if line.startswith("model name")
-        ),
-        platform.processor(),
-    )
-    results: dict = {"cpu": cpu, "cores": os.cpu_count(), "date": time.strftime("%Y-%m-%d %H:%M")}
+    from jaxquad.bench import machine_info
+
+    info = machine_info()
+    results: dict = {"machine": info, "date": time.strftime("%Y-%m-%d %H:%M")}
     for which in args.cases.split(","):
         runs: dict[str, list[dict]] = {"default path": [], "JAXQUAD_XLA_FLAGS=0": []}
         for _ in range(args.repeats):  # the variants alternate
@@ -131,7 +125,7 @@ def main() -> None:
                 f"{med['msteps_per_s']:6.2f} M/s",
                 flush=True,
             )
-    print(f"cpu: {cpu}, {os.cpu_count()} cores")
+    print(f"cpu: {info['cpu']}, {info['cores']} cores")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=1)

@@ -53,8 +53,9 @@ def jax_started() -> bool:
     return bool(started()) if started is not None else True
 
 
-def opted_out() -> bool:
-    return os.environ.get(OPT_OUT, "").strip().lower() in {"0", "off", "false", "no"}
+def opted_out(variable: str = OPT_OUT) -> bool:
+    """Whether the environment variable turns something of jaxquad's off ("0", "off", ...)."""
+    return os.environ.get(variable, "").strip().lower() in {"0", "off", "false", "no"}
 
 
 def small_loops() -> bool:

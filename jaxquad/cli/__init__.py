@@ -105,12 +105,9 @@ def _use_persistent_cache(command: str) -> None:
     Not for `bench` (it times compiles), not with JAXQUAD_CACHE=0, and not where a cache is
     set already (JAX_COMPILATION_CACHE_DIR, or jax.config in the same process): yours wins.
     """
-    if command == "bench" or os.environ.get(CACHE_OPT_OUT, "").strip().lower() in {
-        "0",
-        "off",
-        "false",
-        "no",
-    }:
+    from jaxquad._xla_flags import opted_out
+
+    if command == "bench" or opted_out(CACHE_OPT_OUT):
         return
     import jax
 
