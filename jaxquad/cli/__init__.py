@@ -16,7 +16,7 @@ from typing import NoReturn
 from jaxquad.cli.simulate import EXIT_DIVERGED  # noqa: F401
 from jaxquad.errors import UserError
 
-__all__ = ["main"]
+__all__ = ["console", "main"]
 
 EXIT_USAGE = 2
 
@@ -121,13 +121,26 @@ def _use_persistent_cache(command: str) -> None:
     jax.config.update("jax_compilation_cache_dir", str(path))
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def console() -> int:
+    """The `jaxquad` program (``python -m jaxquad.cli`` too): `main` in a process of its own,
+    whose stderr drops XLA's false alarm on loading cached programs (`_stderr`)."""
+    return main(own_process=True)
+
+
+def main(argv: Sequence[str] | None = None, own_process: bool = False) -> int:
     """Entry point of the `jaxquad` command; returns the exit status."""
     parser = _build_parser()
     args = None
     try:
         args = parser.parse_args(argv)
         _use_persistent_cache(args.command)
+        if own_process:
+            import jax
+
+            if jax.config.jax_compilation_cache_dir:
+                from jaxquad.cli._stderr import filter_xla_false_alarm
+
+                filter_xla_false_alarm()
         return args.func(args)
     except UserError as exc:
         message = " ".join(str(exc).split())

@@ -2,6 +2,6 @@
 
 import sys
 
-from jaxquad.cli import main
+from jaxquad.cli import console
 
-sys.exit(main())
+sys.exit(console())

@@ -52,6 +52,9 @@ def test_a_second_sweep_loads_its_compiled_flight_and_gives_the_same_vehicles(tm
     hits = second.count("Persistent compilation cache hit for 'jit_flight'")
     assert hits >= 1 and hits == second.count("Finished XLA compilation of jit(flight)")
     assert _entries(tmp_path) == stored
+    # On an AVX-512 CPU XLA logs six false "could lead to ... SIGILL" lines per program it
+    # loads; the command drops them and forwards the rest of its stderr (the lines above).
+    assert "Target machine feature" not in second
     a, b = np.load(tmp_path / "a" / "vehicles.npz"), np.load(tmp_path / "b" / "vehicles.npz")
     assert sorted(a.files) == sorted(b.files)
     for key in a.files:

@@ -1,0 +1,61 @@
+"""The command's stderr without XLA's false alarm on loading a cached program.
+
+On a CPU with AVX-512, XLA compiles with LLVM's tuning features ``+prefer-no-gather`` and
+``+prefer-no-scatter``, which the host's feature list never names; so every program loaded
+from JAX's persistent compilation cache logs, from C++ (``cpu_aot_loader.cc``), six lines of
+"Target machine feature ... is not supported on the host machine ... could lead to execution
+errors such as SIGILL". The program was compiled on this machine for this machine: the lines
+are wrong, and they would greet a user on every second run of a command. XLA's logging reads
+its level once, when jaxlib loads, and only for all messages at once, so the command passes
+its stderr (file descriptor 2) through a thread that drops exactly those lines and forwards
+everything else as it comes (progress bars, JAX's logs, errors).
+"""
+
+from __future__ import annotations
+
+import atexit
+import os
+import sys
+import threading
+
+_FALSE_ALARM = (b"cpu_aot_loader.cc", b"Target machine feature")
+
+
+def _keep(line: bytes) -> bool:
+    return not all(marker in line for marker in _FALSE_ALARM)
+
+
+def filter_xla_false_alarm() -> None:
+    """Route file descriptor 2 through a filter for the rest of the process (once)."""
+    if getattr(filter_xla_false_alarm, "installed", False):
+        return
+    try:
+        target = os.dup(2)
+        read, write = os.pipe()
+        sys.stderr.flush()
+        os.dup2(write, 2)
+    except OSError:  # no file descriptor 2 to redirect: leave stderr as it is
+        return
+    os.close(write)
+    filter_xla_false_alarm.installed = True
+
+    def pump() -> None:
+        while data := os.read(read, 1 << 16):
+            # C++ logs write one whole line per call, so a line never straddles two reads
+            kept = b"".join(line for line in data.splitlines(keepends=True) if _keep(line))
+            if kept:
+                os.write(target, kept)
+        os.close(read)
+
+    thread = threading.Thread(target=pump, name="jaxquad-stderr", daemon=True)
+    thread.start()
+
+    def restore() -> None:
+        try:
+            sys.stderr.flush()
+        except (OSError, ValueError):
+            pass
+        os.dup2(target, 2)  # the pipe's last writer closes: the pump drains it and ends
+        thread.join(timeout=5)
+
+    atexit.register(restore)
