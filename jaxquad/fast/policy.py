@@ -46,9 +46,13 @@ def flow(jaxpr: Any, flags: list[bool]) -> list[bool]:
 def depends(fn: Callable[..., Any], args: tuple, on: list[bool]) -> list[bool]:
     """For each output leaf of fn(*args), whether it depends on the input leaves that `on`
     flags (one flag per leaf of args)."""
+    return flow(trace(fn, args), on)
+
+
+def trace(fn: Callable[..., Any], args: tuple) -> Any:
+    """The jaxpr of fn(*args) over the leaves of args, for `flow`."""
     leaves, tree = jax.tree.flatten(args)
-    jaxpr = jax.make_jaxpr(lambda *xs: fn(*jax.tree.unflatten(tree, xs)))(*leaves).jaxpr
-    return flow(jaxpr, on)
+    return jax.make_jaxpr(lambda *xs: fn(*jax.tree.unflatten(tree, xs)))(*leaves).jaxpr
 
 
 @pytree_dataclass
@@ -97,11 +101,12 @@ class BatchLastPolicy(Policy):
         marks = list(batched)
         init = depends(lambda p, s: p.init(s, t0), (one_policy, one), marks + [True] * n_state)
         memory = jax.eval_shape(lambda p, s: p.init(s, t0), one_policy, one)
+        # the update traced once; only the marks change from one pass to the next
+        update = trace(
+            lambda p, m, s, t, h: p.update(m, t, s, h), (one_policy, memory, one, t0, dt)
+        )
         while True:
-            on = marks + init + [True] * n_state + [False, False]
-            after = depends(
-                lambda p, m, s, t, h: p.update(m, t, s, h), (one_policy, memory, one, t0, dt), on
-            )
+            after = flow(update, marks + init + [True] * n_state + [False, False])
             grown = [a or b for a, b in zip(init, after, strict=True)]
             if grown == init:
                 return cls(policy, tuple(not b for b in init), batched, interpret)
