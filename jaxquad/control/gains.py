@@ -26,6 +26,8 @@ _RATE_LIMIT = 4.0  # rad/s, bound on the body rate the attitude error asks for
 _LAG_SPEEDUP = 4.0  # rotor-lag compensation of the controllers' mixers (`make_mixer`)
 
 
+# The designs run under jit: called eagerly, each of their operations would compile apart.
+@jax.jit
 def _attitude_design(params: Params) -> tuple[Array, Array, Array]:
     """Roll/pitch/yaw PD gains (kp (3,), kd (3,)) and the roll/pitch bandwidth wn ().
 
@@ -47,6 +49,7 @@ def _attitude_design(params: Params) -> tuple[Array, Array, Array]:
     return kp, kd, wn
 
 
+@jax.jit
 def _position_design(params: Params, wn_att: Array) -> tuple[Array, Array, Array]:
     """Position gains kx = wn^2, kv = 1.6 wn, ki = 0.2 wn^3, with wn = min(10 rad/s, wn_att / 5)
     for instant rotors and wn_att / 6 with rotor lag.
@@ -61,6 +64,7 @@ def _position_design(params: Params, wn_att: Array) -> tuple[Array, Array, Array
     return ones * wn**2, ones * 2.0 * _ZETA_POS * wn, ones * _KI_FRACTION * wn**3
 
 
+@jax.jit
 def _integral_limit(params: Params, ki: Array) -> Array:
     """Anti-windup bound: the integral may contribute at most 0.3 g of acceleration."""
     return 0.3 * params.gravity / jnp.maximum(jnp.max(ki), 1e-9)

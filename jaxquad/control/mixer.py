@@ -3,6 +3,8 @@ then roll and pitch, thrust last when the rotors saturate."""
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -94,6 +96,7 @@ def _fit(base: Array, delta: Array, lo: Array, hi: Array) -> Array:
     return s * delta
 
 
+@functools.partial(jax.jit, static_argnames="lag_speedup")  # one compile, not one per op
 def make_mixer(params: Params, *, lag_speedup: float = 4.0) -> Mixer:
     """The `Mixer` of a vehicle (unbatched `params`); computes the pseudo-inverse once.
 

@@ -170,6 +170,7 @@ def dynamics(
     return dynamics_with(params, inverse_inertia(params), state, command, air)
 
 
+@jax.jit  # one compile for a call from eager code, not one per operation
 def hover_state(params: Params) -> State:
     """At the origin, level, at rest, every rotor at `hover_speed`; with batched `params` (any
     leaf with a leading batch axis), one state per vehicle."""

@@ -348,7 +348,8 @@ def params_from_dict(
     if terms is None:
         terms = Terms(**_term_flags(arrays, Terms()), **switches)
     dtype = jnp.zeros(()).dtype if dtype is None else jnp.dtype(dtype)
-    leaves = {k: jnp.asarray(v, dtype=dtype) for k, v in arrays.items()}
+    # converted on the host and put as they are (jnp.asarray compiles a program per shape)
+    leaves = {k: jax.device_put(np.asarray(v, dtype=dtype)) for k, v in arrays.items()}
     return Params(**leaves, terms=terms)
 
 
