@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -213,6 +214,7 @@ def test_a_non_finite_objective_stops_the_run_and_keeps_the_best_gains(tmp_path,
         tuning.tune(study, cfg, out, plots=False)
     text = (out / "gains.toml").read_text()
     assert "[controller]" in text and "best gains before iteration 2" in text
+    assert not (out / tune_run.STATE_FILE).exists()  # nothing to resume: it would fail again
     assert float(text.split("kp_z = [")[1].split("]")[0]) == pytest.approx(math.exp(kx0), 1e-6)
 
 
@@ -233,3 +235,60 @@ def test_a_batch_gradient_summed_over_blocks_is_the_whole_batchs():
     value, grad = blocked(theta, inputs)
     assert value == pytest.approx(float(whole_value), rel=1e-12)
     np.testing.assert_allclose(grad, whole_grad, rtol=1e-10, atol=1e-14)
+
+
+def test_a_killed_tune_resumes_to_the_same_gains_and_history(tmp_path, monkeypatch):
+    """A tune stopped after its third iteration (as a kill leaves it: the state saved after
+    each iteration) and resumed gives the gains, history and held-out summary of the tune
+    never stopped; a folder with an unfinished tune is refused without --resume, --resume
+    without one and with another [tune] table are refused, and the state file goes once the
+    tune finishes (PD hover: a quick compile)."""
+    from jaxquad import tuning
+    from jaxquad.sweep import load_study
+    from jaxquad.tuning import run as tune_run
+
+    config = tmp_path / "study.toml"
+    config.write_text(SMALL.replace('name = "se3"', 'name = "pd"'))
+    study = load_study(config)
+    cfg = tuning.tune_config(tuning.read_tune_table(config), "pd", str(config))
+    whole = tuning.tune(study, cfg, tmp_path / "whole", plots=False)
+
+    out = tmp_path / "killed"
+    real = tune_run.BlockedGradient.__call__
+    calls = []
+
+    def dying(self, theta, inputs):
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        calls.append(1)
+        return real(self, theta, inputs)
+
+    monkeypatch.setattr(tune_run.BlockedGradient, "__call__", dying)
+    with pytest.raises(KeyboardInterrupt):
+        tuning.tune(study, cfg, out, plots=False)
+    monkeypatch.setattr(tune_run.BlockedGradient, "__call__", real)
+    assert (out / tune_run.STATE_FILE).exists() and not (out / "summary.json").exists()
+    assert len((out / "history.csv").read_text().splitlines()) == 1 + 3
+
+    with pytest.raises(UserError, match="holds an unfinished tune; add --resume"):
+        tuning.tune(study, cfg, out, plots=False)
+    with pytest.raises(UserError, match="another study or \\[tune\\] table"):
+        other = dataclasses.replace(cfg, learning_rate=0.2)
+        tuning.tune(study, other, out, plots=False, resume=True)
+    with pytest.raises(UserError, match="holds no unfinished tune to resume"):
+        tuning.tune(study, cfg, tmp_path / "empty", plots=False, resume=True)
+
+    resumed = tuning.tune(study, cfg, out, plots=False, resume=True)
+    assert resumed.history == whole.history
+    assert resumed.gains_after == whole.gains_after
+    assert resumed.after["summary"] == whole.after["summary"]
+    for name in ("gains.toml", "history.csv", "study.toml"):
+        assert (out / name).read_text() == (tmp_path / "whole" / name).read_text(), name
+    assert not (out / tune_run.STATE_FILE).exists()
+
+
+def test_tune_resume_without_a_tune_is_one_line(tmp_path):
+    config = tmp_path / "study.toml"
+    config.write_text(SMALL)
+    rc, _, err = run(["tune", "--config", config, "--out", tmp_path / "none", "--resume"])
+    assert rc == 2 and err.count("\n") == 1 and "holds no unfinished tune to resume" in err, err

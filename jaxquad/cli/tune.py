@@ -24,7 +24,8 @@ def add_tune_parser(sub: Any) -> None:
         "and rotor effort, with gradients from one reverse pass through the closed-loop "
         "rollout; then sweep the study's own vehicles (held out) with the default and the "
         "tuned gains. Writes DIR/gains.toml (for sweep/simulate --gains), DIR/study.toml, "
-        "DIR/summary.json, DIR/history.csv and the plots loss.png and histograms.png.",
+        "DIR/summary.json, DIR/history.csv and the plots loss.png and histograms.png, "
+        "iteration by iteration (--resume continues a killed tune).",
     )
     p.add_argument("--config", metavar="STUDY.toml", type=Path, help="study (default: built in)")
     p.add_argument("--out", metavar="DIR", type=Path, required=True, help="output folder")
@@ -37,6 +38,12 @@ def add_tune_parser(sub: Any) -> None:
     p.add_argument("--iterations", metavar="N", type=integer(1), help="optimiser iterations")
     p.add_argument("--batch", metavar="N", type=integer(1), help="vehicles per iteration")
     p.add_argument("--eval-n", metavar="N", type=integer(1), help="held-out vehicles")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the unfinished tune in --out after its last iteration (same --config "
+        "and options)",
+    )
     p.add_argument("--x64", action="store_true", help="compute in float64")
     p.add_argument("--no-plots", action="store_true", help="do not write the PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress bar or table")
@@ -110,7 +117,14 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     if args.eval_n is not None:
         changes["eval_n"] = args.eval_n
     config = dataclasses.replace(config, **changes)
-    result = tune(study, config, args.out, progress=not args.quiet, plots=not args.no_plots)
+    result = tune(
+        study,
+        config,
+        args.out,
+        progress=not args.quiet,
+        plots=not args.no_plots,
+        resume=args.resume,
+    )
     if not args.quiet:
         print(comparison_table(result.summary))
         print(f"jaxquad tune: tuned gains in {args.out / 'gains.toml'}", file=sys.stderr)

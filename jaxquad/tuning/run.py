@@ -5,6 +5,7 @@ after; results written as they come."""
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -67,6 +68,64 @@ class TuneResult:
 
 def _write_text(path: Path, text: str) -> None:
     _atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+
+
+#: The state of an unfinished tune in its folder, rewritten after every iteration (`--resume`).
+STATE_FILE = "tune-state.npz"
+
+
+def _tune_fingerprint(study: Study, config: TuneConfig) -> str:
+    """What a resumed tune must share with the one it continues: the study and the [tune]
+    configuration (the batches and the optimiser follow from them)."""
+    text = study_to_toml(study) + json.dumps(_json_safe(dataclasses.asdict(config)), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _save_state(path: Path, fingerprint: str, done: int, theta, best, opt_state, history):
+    """Everything the gradient loop needs to go on after `done` iterations."""
+    leaves = {f"opt_{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(opt_state))}
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            np.savez(
+                f,
+                fingerprint=np.asarray(fingerprint),
+                done=np.asarray(done),
+                theta=theta,
+                best_value=np.asarray(best[0]),
+                best_theta=best[1],
+                history=np.asarray(json.dumps(history)),
+                **leaves,
+            )
+
+    _atomic_write(path, write)
+
+
+def _load_state(path: Path, fingerprint: str, opt_state0):
+    """(done, theta, best, opt_state, history) of the tune saved in `path`, refused with one
+    line when it is unreadable or of another study or [tune] table."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            saved = {k: f[k] for k in f.files}
+        stored = str(saved["fingerprint"])
+        done = int(saved["done"])
+        theta = np.asarray(saved["theta"], np.float64)
+        best = (float(saved["best_value"]), np.asarray(saved["best_theta"], np.float64))
+        history = json.loads(str(saved["history"]))
+        leaves0, tree = jax.tree.flatten(opt_state0)
+        leaves = [saved[f"opt_{i}"] for i in range(len(leaves0))]
+    except (OSError, ValueError, KeyError, TypeError, EOFError) as exc:
+        raise UserError(f"--resume: {path}: not a jaxquad tune state ({exc})") from None
+    if stored != fingerprint:
+        raise UserError(
+            f"--resume: {path.parent} holds a tune of another study or [tune] table (resume it "
+            "with the same --config and options, or start over without --resume)"
+        )
+    shapes = [(np.shape(a), np.asarray(a).dtype) for a in leaves0]
+    if [(x.shape, x.dtype) for x in leaves] != shapes or theta.shape != best[1].shape:
+        raise UserError(f"--resume: {path}: its optimiser state does not fit this tune")
+    opt_state = jax.tree.unflatten(tree, [jnp.asarray(x) for x in leaves])
+    return done, theta, best, opt_state, history
 
 
 def gains_toml(study: Study, gains: dict[str, Any], note: str) -> str:
@@ -207,6 +266,7 @@ def tune(
     *,
     progress: bool = False,
     plots: bool = True,
+    resume: bool = False,
 ) -> TuneResult:
     """Tune the gains of a study's controller to minimise the objective of `config` over
     Monte-Carlo batches drawn as the study draws its vehicles, and evaluate the gains before
@@ -214,8 +274,15 @@ def tune(
 
     With `out` (a folder), writes as it goes: ``gains.toml`` (the best gains so far, a gains
     file for ``jaxquad sweep --gains`` and ``simulate --gains``), ``history.csv`` (one row per
-    iteration), and at the end ``study.toml`` (the study with the tuned gains),
-    ``summary.json`` and the plots ``loss.png`` and ``histograms.png``.
+    iteration), ``tune-state.npz`` (what the gradient loop needs to go on: theta, the
+    optimiser's state, the best gains, the history; removed when the tune finishes), and at
+    the end ``study.toml`` (the study with the tuned gains), ``summary.json`` and the plots
+    ``loss.png`` and ``histograms.png``.
+
+    resume: continue the unfinished tune in `out` (killed or interrupted) after its last
+    saved iteration, with the same study and `config`: the same gains, history and summary
+    as a tune never stopped (its timings aside). A baseline or evaluation under way when it
+    stopped runs again. Without it, a folder holding an unfinished tune is refused.
 
     Raises:
       UserError: a bad [tune] table (see `TuneConfig`), a missing optional dependency, or a
@@ -258,6 +325,15 @@ def tune(
     start = start_gains(study)
     bounds = check_bounds(config, start, study.source)
     out = None if out is None else Path(out)
+    state_path = None if out is None else out / STATE_FILE
+    if resume and (state_path is None or not state_path.exists()):
+        raise UserError(f"--resume: {out} holds no unfinished tune to resume")
+    if not resume and state_path is not None and state_path.exists():
+        raise UserError(
+            f"--out {out}: holds an unfinished tune; add --resume to continue it, or choose "
+            "another folder"
+        )
+    fingerprint = _tune_fingerprint(study, config)
     if out is not None:  # everything checked: now the folder
         try:
             out.mkdir(parents=True, exist_ok=True)
@@ -273,7 +349,7 @@ def tune(
     vehicle_steps = config.batch * steps
     history: list[dict[str, Any]] = []
     labels = coords.labels()
-    if out is not None:
+    if out is not None and not resume:
         (out / "gains.toml").unlink(missing_ok=True)
 
     def record(row: dict[str, Any]) -> None:
@@ -310,12 +386,20 @@ def tune(
     theta = theta0.copy()
     state = opt.init(jnp.asarray(theta))
     best = (math.inf, theta0.copy())
+    first = 0
+    if resume:
+        first, theta, best, state, rows = _load_state(state_path, fingerprint, state)
+        history.extend(rows)
+        if bar.bar is not None:
+            bar.bar.update(first)
     try:
-        for i in range(config.iterations):
+        for i in range(first, config.iterations):
             value, grad = gradient(jnp.asarray(theta, dtype), batches(i))
             value, grad = float(value), np.asarray(grad, np.float64)
             if not (math.isfinite(value) and np.all(np.isfinite(grad))):
                 save_best(best[1], f"jaxquad tune: best gains before iteration {i + 1}")
+                if state_path is not None:  # resuming would fail the same way
+                    state_path.unlink(missing_ok=True)
                 where = f"; the best gains so far are in {out / 'gains.toml'}" if out else ""
                 raise UserError(
                     f"iteration {i + 1}: the objective or its gradient is not finite "
@@ -338,6 +422,8 @@ def tune(
                 extra = {"value": value, "grad": jnp.asarray(grad), "value_fn": None}
             updates, state = opt.update(jnp.asarray(grad), state, jnp.asarray(theta), **extra)
             theta = np.clip(theta + np.asarray(updates, np.float64), low, high)
+            if state_path is not None:
+                _save_state(state_path, fingerprint, i + 1, theta, best, state, history)
             if bar.bar is not None:
                 bar.bar.set_postfix(objective=f"{value:.4g}", refresh=False)
                 bar.bar.update(1)
@@ -420,6 +506,7 @@ def tune(
 
             plot_loss(history, out / "loss.png")
             plot_histograms(before["per_vehicle"], after["per_vehicle"], out / "histograms.png")
+        state_path.unlink(missing_ok=True)  # finished: nothing left to resume
     return result
 
 
