@@ -102,12 +102,13 @@ def _use_persistent_cache(command: str) -> None:
     second sweep, tune or identify of the same physics skips its compile: a sweep's program
     depends on the study's physics only, not on n, the seed, the spreads or the gains.
 
-    Not for `bench` (it times compiles), not with JAXQUAD_CACHE=0, and not where a cache is
+    Not for `bench` (it times compiles), `presets` and `convert` (they compile nothing worth
+    keeping, and need no cache folder), not with JAXQUAD_CACHE=0, and not where a cache is
     set already (JAX_COMPILATION_CACHE_DIR, or jax.config in the same process): yours wins.
     """
     from jaxquad._xla_flags import opted_out
 
-    if command == "bench" or opted_out(CACHE_OPT_OUT):
+    if command in ("bench", "presets", "convert") or opted_out(CACHE_OPT_OUT):
         return
     import jax
 

@@ -83,8 +83,10 @@ def test_the_cache_is_left_alone_when_opted_out_or_set_by_the_user(
         _use_persistent_cache("sweep")
         assert jax.config.jax_compilation_cache_dir is None
     monkeypatch.delenv("JAXQUAD_CACHE")
-    _use_persistent_cache("bench")  # it times compiles
-    assert jax.config.jax_compilation_cache_dir is None
+    for command in ("bench", "presets", "convert"):  # it times compiles; they compile nothing
+        _use_persistent_cache(command)
+        assert jax.config.jax_compilation_cache_dir is None
+    assert not (tmp_path / "jaxquad").exists()
     jax.config.update("jax_compilation_cache_dir", str(tmp_path / "own"))
     _use_persistent_cache("sweep")
     assert jax.config.jax_compilation_cache_dir == str(tmp_path / "own")
