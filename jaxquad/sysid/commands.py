@@ -77,14 +77,18 @@ def fit_motor_curve(
     """(a, idle, chi2): the curve's shape of least equation error, a in [0, 1] and idle in
     [0, 0.3]: a grid, then a pattern search that halves its steps."""
     from jaxquad.sysid.equation_error import _equation_error
-    from jaxquad.sysid.prepare import _prepare
+    from jaxquad.sysid.prepare import _prepare, _with_rotor_speeds
 
     cache: dict[tuple[float, float], float] = {}
+    bases = [_prepare(log, "zoh") for log in logs]  # the curve changes the rotor channel only
 
     def loss(a: float, idle: float) -> float:
         key = (round(a, 6), round(idle, 6))
         if key not in cache:
-            preps = [_prepare(as_speeds(log, a, idle, w_max), "zoh") for log in logs]
+            preps = [
+                _with_rotor_speeds(base, as_speeds(log, a, idle, w_max), "zoh")
+                for base, log in zip(bases, logs, strict=True)
+            ]
             cache[key] = _equation_error(params, preps, names, 0.3)[1]
         return cache[key]
 

@@ -137,13 +137,17 @@ def _delayed(log: FlightLog, delay: float) -> FlightLog:
 
 def _with_motor_delay(params, logs, fit, motor_delay, options) -> FitResult:
     from jaxquad.sysid.equation_error import _equation_error
-    from jaxquad.sysid.prepare import _prepare
+    from jaxquad.sysid.prepare import _prepare, _with_rotor_speeds
 
     if motor_delay == "auto":
         names = fit_names(fit)
+        bases = [_prepare(log, "zoh") for log in logs]  # a delay moves the rotor channel only
 
         def loss(delay: float) -> float:
-            preps = [_prepare(_delayed(log, delay), "zoh") for log in logs]
+            preps = [
+                _with_rotor_speeds(base, _delayed(log, delay), "zoh")
+                for base, log in zip(bases, logs, strict=True)
+            ]
             return _equation_error(params, preps, names, 0.3)[1]
 
         grid = np.linspace(-MAX_MOTOR_DELAY, MAX_MOTOR_DELAY, 21)

@@ -64,17 +64,29 @@ class _Prepared:
     sigma_w: float  # apparent noise level of the rotor speeds, rad/s
 
 
+def _rotor_channel(log: FlightLog, t: np.ndarray, timing: str) -> tuple[np.ndarray, float]:
+    """The rotor speeds as the fit holds them, and their apparent noise level."""
+    w = np.asarray(log.rotor_speed, np.float64)
+    if timing == "state":
+        w = np.concatenate([w[1:], w[-1:]], axis=0)
+    w_val, _, w_lev = _local_fit(t, w, 3, 2)
+    return w, _noise(w - w_val, w_lev)
+
+
+def _with_rotor_speeds(prep: _Prepared, log: FlightLog, timing: str) -> _Prepared:
+    """`prep` for `log`, the same flight with other rotor speeds (a motor curve, a delay):
+    only the rotor channel is prepared again, the rest does not depend on it."""
+    w, sigma_w = _rotor_channel(log, prep.t, timing)
+    return dataclasses.replace(prep, log=log, w=w, sigma_w=sigma_w)
+
+
 def _prepare(log: FlightLog, timing: str) -> _Prepared:
     t = np.asarray(log.t, np.float64)
     n = t.shape[0]
     dt = float(np.median(np.diff(t)))
     half = max(3, int(round(0.03 / dt)))
-    w = np.asarray(log.rotor_speed, np.float64)
-    if timing == "state":
-        w = np.concatenate([w[1:], w[-1:]], axis=0)
+    w, sigma_w = _rotor_channel(log, t, timing)
     sigma: dict[str, float] = {}
-    w_val, _, w_lev = _local_fit(t, w, 3, 2)
-    sigma_w = _noise(w - w_val, w_lev)
     zeros = np.zeros((n, 3))
     pos, vel, omega = zeros, zeros, zeros
     quat = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
