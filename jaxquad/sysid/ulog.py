@@ -476,10 +476,11 @@ def write_topics(path: Path, topics: dict, *, start_us: int = 1_000_000, params=
         if name.startswith("struct:"):
             continue
         out += _message(b"A", struct.pack("<BH", 0, msg_id) + name.encode())
-        for k in range(len(rows["timestamp"])):
-            payload = struct.pack("<Q", int(rows["timestamp"][k]))
-            payload += _pack(fields, {f: np.asarray(v)[k] for f, v in rows.items()}, layouts)
-            rows_out.append((int(rows["timestamp"][k]), msg_id, payload))
+        columns = {f: np.asarray(v) for f, v in rows.items()}  # once, not once per row
+        for k in range(len(columns["timestamp"])):
+            payload = struct.pack("<Q", int(columns["timestamp"][k]))
+            payload += _pack(fields, {f: v[k] for f, v in columns.items()}, layouts)
+            rows_out.append((int(columns["timestamp"][k]), msg_id, payload))
         msg_id += 1
     for _, mid, payload in sorted(rows_out, key=lambda r: r[0]):
         out += _message(b"D", struct.pack("<H", mid) + payload)
