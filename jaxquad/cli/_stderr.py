@@ -40,11 +40,15 @@ def filter_xla_false_alarm() -> None:
     filter_xla_false_alarm.installed = True
 
     def pump() -> None:
+        forward = True
         while data := os.read(read, 1 << 16):
             # C++ logs write one whole line per call, so a line never straddles two reads
             kept = b"".join(line for line in data.splitlines(keepends=True) if _keep(line))
-            if kept:
-                os.write(target, kept)
+            if kept and forward:
+                try:
+                    os.write(target, kept)
+                except OSError:  # stderr went away (a closed pipe): keep draining, or
+                    forward = False  # writers would block once the pipe is full
         os.close(read)
 
     thread = threading.Thread(target=pump, name="jaxquad-stderr", daemon=True)

@@ -39,3 +39,28 @@ def test_only_xla_false_alarm_is_dropped_from_stderr():
         b"progress 10%\rW cpu_aot_loader.cc: another message\nan error line\n"
         b"last words without a newline"
     )
+
+
+_CLOSED = """
+import os, sys
+from jaxquad.cli._stderr import filter_xla_false_alarm
+filter_xla_false_alarm()
+for _ in range(2000):  # far more than a pipe holds
+    os.write(2, b"x" * 100 + b"\\n")
+print("done")
+"""
+
+
+@pytest.mark.multiprocess
+def test_a_closed_stderr_does_not_block_the_command():
+    """Its reader gone (`jaxquad ... 2>&1 | head`), stderr is drained and dropped: writing to
+    it never blocks the command."""
+    import os
+
+    read, write = os.pipe()
+    os.close(read)  # the reader is gone before the command writes
+    done = subprocess.run(
+        [sys.executable, "-c", _CLOSED], stdout=subprocess.PIPE, stderr=write, timeout=60
+    )
+    os.close(write)
+    assert done.returncode == 0 and done.stdout == b"done\n"
