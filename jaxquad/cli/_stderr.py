@@ -1,11 +1,11 @@
 """The command's stderr without XLA's false alarm on loading a cached program.
 
 On a CPU with AVX-512, XLA compiles with LLVM's tuning features ``+prefer-no-gather`` and
-``+prefer-no-scatter``, which the host's feature list never names; so every program loaded
-from JAX's persistent compilation cache logs, from C++ (``cpu_aot_loader.cc``), six lines of
-"Target machine feature ... is not supported on the host machine ... could lead to execution
-errors such as SIGILL". The program was compiled on this machine for this machine: the lines
-are wrong, and they would greet a user on every second run of a command. XLA's logging reads
+``+prefer-no-scatter``, which the host's feature list never names; so programs loaded from
+JAX's persistent compilation cache log, from C++ (``cpu_aot_loader.cc``), lines of "Target
+machine feature ... is not supported on the host machine ... could lead to execution errors
+such as SIGILL". The program was compiled on this machine for this machine: the lines are
+wrong, and they would greet a user on a second run of a command. XLA's logging reads
 its level once, when jaxlib loads, and only for all messages at once, so the command passes
 its stderr (file descriptor 2) through a thread that drops exactly those lines and forwards
 everything else as it comes (progress bars, JAX's logs, errors).
