@@ -26,7 +26,7 @@ from jaxquad.io import _atomic_write
 from jaxquad.multirotor.params import toml_value
 from jaxquad.sweep.engine import _check_precision, simulate_vehicles
 from jaxquad.sweep.sampling import sample_vehicles
-from jaxquad.sweep.study import Study, _dtype, study_to_toml
+from jaxquad.sweep.study import Study, _dtype, _fingerprint, study_to_toml
 from jaxquad.sweep.summary import _json_safe, summarize
 from jaxquad.tuning.config import TuneConfig, _at, check_bounds
 from jaxquad.tuning.objective import (
@@ -77,7 +77,7 @@ STATE_FILE = "tune-state.npz"
 def _tune_fingerprint(study: Study, config: TuneConfig) -> str:
     """What a resumed tune must share with the one it continues: the study and the [tune]
     configuration (the batches and the optimiser follow from them)."""
-    text = study_to_toml(study) + json.dumps(_json_safe(dataclasses.asdict(config)), sort_keys=True)
+    text = _fingerprint(study) + json.dumps(_json_safe(dataclasses.asdict(config)), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
