@@ -15,6 +15,7 @@ themselves for instant rotors).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -227,6 +228,27 @@ def make_flyer(
     )
 
 
+# One compiled program for the flight and what is read from it (op by op, the commands and
+# the specific force compiled some 60 small programs per new log shape).
+@functools.partial(jax.jit, static_argnames=("dt_sub", "samples", "substeps", "accel"))
+def _fly(params, flyer, state0, dt_sub, *, samples, substeps, accel):
+    dtype = params.mass.dtype
+    states = rollout(params, state0, flyer, dt_sub, steps=samples * substeps, save=substeps)
+    # The commands the flyer held: recomputed from the sampled states at the same times.
+    k = jnp.arange(samples + 1) * substeps
+    t = jnp.asarray(0.0, dtype) + k.astype(dtype) * jnp.asarray(dt_sub, dtype)
+    w = jax.vmap(flyer.command)(t, states)
+
+    def specific_force(state, command):
+        rot = quat_to_matrix(state.quat)
+        v_body = rot.T @ state.vel
+        rotor = effective_rotor_speed(params, state.rotor_speed, command)
+        force, _ = body_wrench(params, rotor, v_body, state.omega)
+        return force / params.mass
+
+    return t, w, states, jax.vmap(specific_force)(states, w) if accel else None
+
+
 def generate_flight(
     params: Params,
     *,
@@ -273,21 +295,10 @@ def generate_flight(
         box=box,
         yaw_step=yaw_step,
     )
-    state0 = hover_state(params).replace(pos=jnp.asarray([0.0, 0.0, 1.0], dtype))
-    states = rollout(params, state0, flyer, dt_sub, steps=samples * substeps, save=substeps)
-    # The commands the flyer held: recomputed from the sampled states at the same times.
-    k = jnp.arange(samples + 1) * substeps
-    t = jnp.asarray(0.0, dtype) + k.astype(dtype) * jnp.asarray(dt_sub, dtype)
-    w = jax.vmap(flyer.command)(t, states)
-
-    def specific_force(state, command):
-        rot = quat_to_matrix(state.quat)
-        v_body = rot.T @ state.vel
-        rotor = effective_rotor_speed(params, state.rotor_speed, command)
-        force, _ = body_wrench(params, rotor, v_body, state.omega)
-        return force / params.mass
-
-    accel = jax.vmap(specific_force)(states, w) if imu is not False else None
+    state0 = hover_state(params).replace(pos=jnp.asarray(np.array([0.0, 0.0, 1.0], dtype)))
+    t, w, states, accel = _fly(
+        params, flyer, state0, dt_sub, samples=samples, substeps=substeps, accel=imu is not False
+    )
     omega = states.omega
     if imu is not False and imu is not True:
         from jaxquad.sensors import IMU, measure_imu

@@ -5,6 +5,7 @@ complement), and the covariance of the estimate."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -52,8 +53,11 @@ def _linearize_impl(base, ref, scale, windows, u, z_all, *, names, log, substeps
             return _window_residuals(params, win, x[p:], substeps, bias)
 
         x = jnp.concatenate([u, z])
-        r, jvp = jax.linearize(f, x)
-        jac = jax.vmap(jvp, out_axes=-1)(jnp.eye(x.shape[0], dtype=x.dtype))
+        # jax.jacfwd's way (jvp under vmap): one scan carries the state and every tangent;
+        # jax.linearize's separate tangent scan compiled 2.7x slower (benchmarks/RESULTS.md).
+        r, jac = jax.vmap(lambda t: jax.jvp(f, (x,), (t,)), out_axes=(None, -1))(
+            jnp.eye(x.shape[0], dtype=x.dtype)
+        )
         r_flat = r.reshape(-1)
         jac = jac.reshape(r_flat.shape[0], -1)
         ju, jz = jac[:, :p], jac[:, p:]
@@ -241,19 +245,34 @@ def _levenberg_marquardt(problem, u, z, lin, free, max_iterations, report, histo
     return u, z, lin, iterations
 
 
-def _adam(problem, u, z, steps, report, history, learning_rate=0.01):
-    """Adam (optax) on the parameters alone, windows started from the measured states."""
+def _adam_optimizer(steps: int, learning_rate: float):
     import optax
 
+    return optax.adam(optax.exponential_decay(learning_rate, steps, 0.1))
+
+
+# One compiled update per schedule (op by op, optax's update compiled some 20 small programs).
+@functools.partial(jax.jit, static_argnames=("steps", "learning_rate"))
+def _adam_init(u, *, steps, learning_rate):
+    return _adam_optimizer(steps, learning_rate).init(u)
+
+
+@functools.partial(jax.jit, static_argnames=("steps", "learning_rate"))
+def _adam_update(grad, state, *, steps, learning_rate):
+    return _adam_optimizer(steps, learning_rate).update(grad, state)
+
+
+def _adam(problem, u, z, steps, report, history, learning_rate=0.01):
+    """Adam (optax) on the parameters alone, windows started from the measured states."""
     lin = problem.linearize(u, z)
     if steps <= 0:
         return u, lin, 0
-    opt = optax.adam(optax.exponential_decay(learning_rate, steps, 0.1))
-    state = opt.init(jnp.asarray(u))
+    schedule = {"steps": steps, "learning_rate": learning_rate}
+    state = _adam_init(jax.device_put(np.asarray(u)), **schedule)
     best = (problem.loss(u, z, lin, use_prior=False), u, lin)
     for i in range(steps):
-        grad = jnp.asarray(np.where(np.isfinite(lin.gu), lin.gu, 0.0))
-        updates, state = opt.update(grad, state)
+        grad = jax.device_put(np.where(np.isfinite(lin.gu), lin.gu, 0.0))
+        updates, state = _adam_update(grad, state, **schedule)
         u = np.maximum(u + np.asarray(updates, np.float64), problem.lower)
         lin = problem.linearize(u, z)
         loss = problem.loss(u, z, lin, use_prior=False)
