@@ -15,6 +15,7 @@ m/s^2, rotor speeds 2 rad/s.
 from __future__ import annotations
 
 import json
+import re
 
 import jax
 import jax.numpy as jnp
@@ -328,6 +329,31 @@ def test_second_fit_does_not_recompile(flight):
     before = solver._linearize._cache_size()
     sysid.identify(PRIOR, add_noise(flight, NoiseModel(), 3).replace(accel=None), FIT)
     assert solver._linearize._cache_size() == before
+
+
+def test_the_fits_window_loop_runs_kernel_by_kernel(flight, monkeypatch):
+    """XLA's small-loop rule (raised by jaxquad's flag) would compile the window loop, a step
+    with a tangent per unknown, into one kernel: about 3x the compile time for no speed. The
+    compiled fit keeps that loop out of the one-kernel calls (small loops inside it, the
+    inertia's LU pivots, may still be one kernel each)."""
+    calls = []
+
+    def spy(*args, **kwargs):
+        calls.append((args, kwargs))
+        raise RuntimeError("stop")
+
+    original = solver._linearize
+    monkeypatch.setattr(solver, "_linearize", spy)
+    with pytest.raises(RuntimeError, match="stop"):
+        sysid.identify(PRIOR, flight.slice(0, 400), FIT)
+    args, kwargs = calls[0]
+    text = original.lower(*args, **kwargs).compile().as_text()
+    hoisted = [
+        re.search(r'op_name="([^"]+)"', line).group(1)
+        for line in text.splitlines()
+        if "xla_cpu_small_call" in line
+    ]
+    assert not [name for name in hoisted if name.endswith("jvp()))/while")], hoisted
 
 
 # --------------------------------------------------------------------------- refusals

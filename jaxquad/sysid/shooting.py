@@ -154,6 +154,18 @@ def _start_state(win: Windows, z: Array, gyro_bias: Array | float = 0.0) -> Stat
     return State(win.pos0 + dz[0:3], win.vel0 + dz[3:6], quat, omega, rotor)
 
 
+def _kernel_by_kernel(x: Array) -> Array:
+    """x itself, passed through a 1x1 Cholesky factorisation (a LAPACK call).
+
+    XLA:CPU compiles a while loop with a small body into one kernel (jaxquad's small-loop
+    flag raises that limit for rollouts), unless the body calls a library routine. The fit's
+    window loop, a step with a tangent per unknown, compiled about 3x slower as one kernel
+    and ran no faster (benchmarks/RESULTS.md); the call keeps it kernel by kernel.
+    """
+    one = jax.lax.linalg.cholesky(jnp.reshape(1.0 + 0.0 * x, (1, 1)))
+    return x * one[0, 0]
+
+
 def _simulate(params: Params, win: Windows, z: Array, substeps: int, gyro_bias=0.0) -> State:
     """States at the K rows of one window, simulated from its start state (RK4)."""
     w = win.w
@@ -161,7 +173,7 @@ def _simulate(params: Params, win: Windows, z: Array, substeps: int, gyro_bias=0
 
     def one(state, inputs):
         w_k, dt_k = inputs
-        h = dt_k / substeps
+        h = _kernel_by_kernel(dt_k) / substeps
         for _ in range(substeps):
             state = step(params, state, w_k, h)
         return state, state
