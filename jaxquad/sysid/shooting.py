@@ -162,6 +162,8 @@ def _kernel_by_kernel(x: Array) -> Array:
     window loop, a step with a tangent per unknown, compiled about 3x slower as one kernel
     and ran no faster (benchmarks/RESULTS.md); the call keeps it kernel by kernel.
     """
+    if jax.default_backend() != "cpu":  # the rule is XLA:CPU's; elsewhere a call costs a launch
+        return x
     one = jax.lax.linalg.cholesky(jnp.reshape(1.0 + 0.0 * x, (1, 1)))
     return x * one[0, 0]
 
