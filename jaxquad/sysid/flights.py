@@ -229,7 +229,7 @@ def make_flyer(
 
 
 # One compiled program for the flight and what is read from it (op by op, the commands and
-# the specific force compiled some 60 small programs per new log shape).
+# the specific force compiled some 90 small programs per new log shape).
 @functools.partial(jax.jit, static_argnames=("dt_sub", "samples", "substeps", "accel"))
 def _fly(params, flyer, state0, dt_sub, *, samples, substeps, accel):
     dtype = params.mass.dtype
