@@ -32,12 +32,11 @@ from jaxquad.multirotor.params import Params
 from jaxquad.multirotor.policy import Policy
 from jaxquad.multirotor.rotors import (
     allocation_matrix,
-    body_wrench,
-    effective_rotor_speed,
     hover_speed,
 )
-from jaxquad.multirotor.state import quat_to_euler, quat_to_matrix
+from jaxquad.multirotor.state import quat_to_euler
 from jaxquad.sysid.logs import FlightLog
+from jaxquad.sysid.shooting import _specific_force
 
 __all__ = ["NoiseModel", "SetpointFlyer", "add_noise", "generate_flight", "make_flyer"]
 
@@ -238,15 +237,8 @@ def _fly(params, flyer, state0, dt_sub, *, samples, substeps, accel):
     k = jnp.arange(samples + 1) * substeps
     t = jnp.asarray(0.0, dtype) + k.astype(dtype) * jnp.asarray(dt_sub, dtype)
     w = jax.vmap(flyer.command)(t, states)
-
-    def specific_force(state, command):
-        rot = quat_to_matrix(state.quat)
-        v_body = rot.T @ state.vel
-        rotor = effective_rotor_speed(params, state.rotor_speed, command)
-        force, _ = body_wrench(params, rotor, v_body, state.omega)
-        return force / params.mass
-
-    return t, w, states, jax.vmap(specific_force)(states, w) if accel else None
+    force = jax.vmap(lambda s, c: _specific_force(params, s, c))
+    return t, w, states, force(states, w) if accel else None
 
 
 def generate_flight(
