@@ -175,6 +175,10 @@ def test_yaw_only_flight_reports_the_ratio(flight):
     assert result.values["k_torque"] / result.values["Izz"] == pytest.approx(ratio, rel=1e-6)
     assert any("k_torque/Izz" in note and "held at its prior" in note for note in result.notes)
     assert abs(result.values["k_thrust"] / TRUTH["k_thrust"] - 1) < 0.01
+    # Gauss-Newton stops once the loss settles, though the step along the direction the flight
+    # does not fix stays large: four runs (three parameters held in turn), none of 30 steps.
+    steps = [loss for stage, loss in result.history if stage == "gauss-newton"]
+    assert len(steps) < 60, len(steps)
 
 
 # --------------------------------------------------------------------------- independent simulator

@@ -210,7 +210,8 @@ def _identify(
         (whichever explains the data clearly better; "zoh" when in doubt).
       adam_steps: Adam steps on the parameters from the measured start states before
         Gauss-Newton (0 to skip).
-      max_iterations: Levenberg-Marquardt iterations at most.
+      max_iterations: Levenberg-Marquardt iterations at most (fewer once an iteration lowers
+        the loss by less than 1e-8 of itself, as scipy's least_squares ftol).
       max_rows: log rows used by the output-error fit at most (None: all), in windows spread
         evenly over the logs; the cost of each iteration grows with it.
       identifiable_rtol: a parameter whose relative standard error exceeds this is reported as

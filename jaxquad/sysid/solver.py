@@ -214,7 +214,7 @@ class _Problem:
         return hess, scores
 
 
-def _levenberg_marquardt(problem, u, z, lin, free, max_iterations, report, history, tol=1e-10):
+def _levenberg_marquardt(problem, u, z, lin, free, max_iterations, report, history, tol=1e-8):
     """Levenberg-Marquardt from (u, z); returns (u, z, lin, iterations)."""
     lam = 1e-3
     loss = problem.loss(u, z, lin)
@@ -240,7 +240,9 @@ def _levenberg_marquardt(problem, u, z, lin, free, max_iterations, report, histo
         lam = max(lam / 3.0, 1e-9)
         history.append(("gauss-newton", 2.0 * lin.data / max(problem.n_residuals, 1)))
         report("gauss-newton", it + 1, max_iterations, history[-1][1])
-        if (change <= tol * max(loss, 1e-300) and step_size < 1e-6) or step_size < 1e-10:
+        # Converged once the loss falls by less than tol of itself (least_squares' ftol):
+        # along a direction the logs do not fix, the step stays large while the loss stays put.
+        if change <= tol * loss or step_size < 1e-10:
             break
     return u, z, lin, iterations
 
