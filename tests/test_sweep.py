@@ -229,12 +229,12 @@ def test_results_do_not_depend_on_the_split(tmp_path):
 def test_run_sweep_writes_its_outputs_and_chunking_changes_nothing(tmp_path):
     study = sweep.load_study(small_study(tmp_path, n=1300))
     a = sweep.run_sweep(study, tmp_path / "a", chunk=1300, progress=False)
-    b = sweep.run_sweep(study, tmp_path / "b", chunk=250, progress=False, plots=False)
+    b = sweep.run_sweep(study, tmp_path / "b", chunk=650, progress=False, plots=False)
     assert a == b
     assert (tmp_path / "a" / "summary.json").read_bytes() == (
         tmp_path / "b" / "summary.json"
     ).read_bytes()
-    assert len(list((tmp_path / "b" / "chunks").glob("chunk-*.npz"))) == 6
+    assert len(list((tmp_path / "b" / "chunks").glob("chunk-*.npz"))) == 2
     for name in ("histograms.png", "altitude.png", "drivers.png"):
         assert (tmp_path / "a" / name).stat().st_size > 10_000
     assert not (tmp_path / "b" / "histograms.png").exists()

@@ -47,10 +47,13 @@ class _Engine:
         self.compiled: list[Any] | None = None
         self.compile_s = 0.0
 
-    def _inputs(self, sample: dict[str, np.ndarray], lo: int, hi: int) -> list[dict[str, Any]]:
+    def _inputs(
+        self, sample: dict[str, np.ndarray], lo: int, hi: int, devices: int | None = None
+    ) -> list[dict[str, Any]]:
+        """The blocks of vehicles [lo, hi) on the first `devices` devices (default all)."""
         dtype = _dtype(self.study)
         blocks = []
-        for d, sharding in enumerate(self.shardings):
+        for d, sharding in enumerate(self.shardings[:devices]):
             a, b = lo + d * self.block, lo + (d + 1) * self.block
             block = {}
             for key in input_leaves(self.study):
@@ -88,10 +91,14 @@ class _Engine:
         with the controller's `gains` (`study_gains`)."""
         if self.compiled is None:
             self.compile(sample, gains)
-        blocks = self._inputs(sample, lo, hi)
+        # Only the devices that hold vehicles of [lo, hi) fly: the others would fly copies.
+        used = -(-(hi - lo) // self.block)
+        blocks = self._inputs(sample, lo, hi, used)
         outs = [
             fn(block, g)
-            for fn, block, g in zip(self.compiled, blocks, self._gains(gains), strict=True)
+            for fn, block, g in zip(
+                self.compiled[:used], blocks, self._gains(gains)[:used], strict=True
+            )
         ]
         host = [{k: np.asarray(v) for k, v in out.items()} for out in outs]
         return {k: np.concatenate([h[k] for h in host])[: hi - lo] for k in host[0]}

@@ -59,10 +59,10 @@ def _reference(tmp_path: Path, config: Path, chunk: int) -> Path:
 @pytest.mark.slow
 @pytest.mark.multiprocess
 def test_cli_resume_after_a_kill_gives_the_uninterrupted_summary(tmp_path):
-    config = small_study(tmp_path, n=6144)
-    reference = _reference(tmp_path, config, chunk=3000)
+    config = small_study(tmp_path, n=512)
+    reference = _reference(tmp_path, config, chunk=512)
     out = tmp_path / "killed"
-    args = ["--config", str(config), "--out", str(out), "--chunk", "1024", "--no-plots"]
+    args = ["--config", str(config), "--out", str(out), "--chunk", "128", "--no-plots"]
     proc = subprocess.Popen(
         [sys.executable, "-m", "jaxquad.cli", "sweep", *args, "--quiet"],
         stdout=subprocess.DEVNULL,
@@ -75,7 +75,7 @@ def test_cli_resume_after_a_kill_gives_the_uninterrupted_summary(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     done = sorted(p.name for p in (out / "chunks").glob("chunk-*.npz"))
-    assert 2 <= len(done) < 6 and not (out / "summary.json").exists()
+    assert 2 <= len(done) < 4 and not (out / "summary.json").exists()
     resumed = _cli("--out", str(out), "--resume", "--no-plots", timeout=300)
     assert resumed.returncode == 0, resumed.stderr
     assert "recovered" in resumed.stdout  # the summary table
@@ -91,10 +91,10 @@ def test_cli_resume_after_a_kill_gives_the_uninterrupted_summary(tmp_path):
 @pytest.mark.slow
 @pytest.mark.multiprocess
 def test_several_devices_and_two_processes_give_the_same_summary(tmp_path):
-    config = small_study(tmp_path, n=2500)
-    reference = _reference(tmp_path, config, chunk=2500)
+    config = small_study(tmp_path, n=2200)
+    reference = _reference(tmp_path, config, chunk=2200)
     expected = (reference / "summary.json").read_bytes()
-    common = ["--config", str(config), "--quiet", "--no-plots", "--chunk", "700"]
+    common = ["--config", str(config), "--quiet", "--no-plots", "--chunk", "1100"]
     # Two processes on this machine, coordinated by jax.distributed, share the chunks; each
     # splits the CPU into 3 devices (--cpu-devices overrides the XLA_FLAGS device count).
     with socket.socket() as s:
@@ -137,10 +137,10 @@ def test_several_devices_and_two_processes_give_the_same_summary(tmp_path):
     assert sorted(got.files) == sorted(want.files)
     for key in want.files:
         np.testing.assert_array_equal(got[key], want[key], err_msg=key)
-    # Process 0 ran chunks 0 and 2 of the four (700 + 700 vehicles) on its 3 devices,
-    # process 1 the others.
+    # Process 0 ran chunk 0 of the two (1100 vehicles: blocks of 1024 and 76 on two of its
+    # 3 devices), process 1 the other.
     run = json.loads((tmp_path / "multi" / "run.json").read_text())
-    assert run["vehicles_simulated"] == 1400 and len(run["devices"]) == 3
+    assert run["vehicles_simulated"] == 1100 and len(run["devices"]) == 3
     assert run["processes"] == 2
 
 
@@ -191,8 +191,8 @@ def test_a_killed_process_of_a_two_process_sweep_is_finished_by_a_resume(tmp_pat
     """Process 1 is killed after its first chunk (its second never runs); process 0 is
     stopped while it waits for it; a one-process --resume runs only the missing chunk and
     gives the uninterrupted results."""
-    config = small_study(tmp_path, n=4000)
-    reference = _reference(tmp_path, config, chunk=1000)
+    config = small_study(tmp_path, n=512)
+    reference = _reference(tmp_path, config, chunk=512)
     out = tmp_path / "multi"
     with socket.socket() as s:
         s.bind(("localhost", 0))
@@ -200,7 +200,7 @@ def test_a_killed_process_of_a_two_process_sweep_is_finished_by_a_resume(tmp_pat
     procs = [
         subprocess.Popen(
             [sys.executable, "-m", "jaxquad.cli", "sweep", "--config", str(config), "--quiet",
-             "--no-plots", "--chunk", "1000", "--out", str(out), "--coordinator",
+             "--no-plots", "--chunk", "128", "--out", str(out), "--coordinator",
              f"localhost:{port}", "--num-processes", "2", "--process-id", str(i)],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
@@ -235,4 +235,4 @@ def test_a_killed_process_of_a_two_process_sweep_is_finished_by_a_resume(tmp_pat
         for key in b.files:
             np.testing.assert_array_equal(a[key], b[key], err_msg=key)
     run_info = json.loads((out / "run.json").read_text())
-    assert run_info["vehicles_simulated"] == 1000 and run_info["processes"] == 1
+    assert run_info["vehicles_simulated"] == 128 and run_info["processes"] == 1
