@@ -184,6 +184,13 @@ def test_yaw_only_flight_reports_the_ratio(flight):
 # --------------------------------------------------------------------------- independent simulator
 
 
+def _cross(a, b):
+    """a x b of two 3-vectors (np.cross costs about 20 times as much per call)."""
+    return np.array(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
 def _plus_quad_rhs(t, x, w2, m, g, k, b, arm, inertia, inertia_inv):
     """The "+" quadcopter of the course notes, written out independently of jaxquad."""
     v, q, om = x[3:6], x[6:10], x[10:13]
@@ -195,8 +202,8 @@ def _plus_quad_rhs(t, x, w2, m, g, k, b, arm, inertia, inertia_inv):
     torque = np.array(
         [k * arm * (w2[3] - w2[1]), k * arm * (w2[2] - w2[0]), b * (w2[0] - w2[1] + w2[2] - w2[3])]
     )
-    om_dot = inertia_inv @ (torque - np.cross(om, inertia @ om))
-    q_dot = np.concatenate([0.5 * (qw * om + np.cross(q[:3], om)), [-0.5 * q[:3] @ om]])
+    om_dot = inertia_inv @ (torque - _cross(om, inertia @ om))
+    q_dot = np.concatenate([0.5 * (qw * om + _cross(q[:3], om)), [-0.5 * q[:3] @ om]])
     return np.concatenate([v, acc, q_dot, om_dot])
 
 

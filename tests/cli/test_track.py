@@ -69,7 +69,16 @@ def _seed_rhs(t, x, w):
     torque = np.array(
         [k * arm * (w2[3] - w2[1]), k * arm * (w2[2] - w2[0]), b * (w2[0] - w2[1] + w2[2] - w2[3])]
     )
-    omega_dot = np.linalg.solve(inertia, torque - np.cross(omega, inertia @ omega))
+    j = np.diag(inertia)  # diagonal: J^-1 is a division; w x (J w) written out (np.cross is slow)
+    jw = j * omega
+    gyro = np.array(
+        [
+            omega[1] * jw[2] - omega[2] * jw[1],
+            omega[2] * jw[0] - omega[0] * jw[2],
+            omega[0] * jw[1] - omega[1] * jw[0],
+        ]
+    )
+    omega_dot = (torque - gyro) / j
     return np.concatenate([x[3:6], acc, euler_rate, omega_dot])
 
 
