@@ -286,6 +286,28 @@ def test_a_killed_tune_resumes_to_the_same_gains_and_history(tmp_path, monkeypat
         assert (out / name).read_text() == (tmp_path / "whole" / name).read_text(), name
     assert not (out / tune_run.STATE_FILE).exists()
 
+    # Stopped in the held-out evaluation, after its last iteration: the resume compiles no
+    # gradient and gives the same tune.
+    late = tmp_path / "late"
+
+    def stopped(self, gains):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(tune_run._Evaluator, "__call__", stopped)
+        with pytest.raises(KeyboardInterrupt):
+            tuning.tune(study, cfg, late, plots=False)
+    assert (late / tune_run.STATE_FILE).exists()
+
+    def no_compile(self, theta, inputs):
+        raise AssertionError("the gradient was compiled")
+
+    with monkeypatch.context() as m:
+        m.setattr(tune_run.BlockedGradient, "compile", no_compile)
+        again = tuning.tune(study, cfg, late, plots=False, resume=True)
+    assert again.history == whole.history and again.gains_after == whole.gains_after
+    assert again.summary["compile_s"] == 0.0
+
 
 def test_tune_resume_without_a_tune_is_one_line(tmp_path):
     config = tmp_path / "study.toml"

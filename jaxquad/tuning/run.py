@@ -371,17 +371,6 @@ def tune(
 
     # 1. Gradient descent.
 
-    if progress:
-        print(
-            f"jaxquad tune: compiling the gradient of {config.batch} vehicles x {steps} steps",
-            file=sys.stderr,
-            flush=True,
-        )
-    compile_start = time.perf_counter()
-    gradient.compile(jnp.asarray(theta0, dtype), batches(0))
-    compile_s = time.perf_counter() - compile_start
-    started = time.perf_counter()
-    bar = Progress(config.iterations, progress, terminal_only=False, desc="tune", unit="it")
     opt = _optimizer(config)
     theta = theta0.copy()
     state = opt.init(jnp.asarray(theta))
@@ -390,8 +379,21 @@ def tune(
     if resume:
         first, theta, best, state, rows = _load_state(state_path, fingerprint, state)
         history.extend(rows)
-        if bar.bar is not None:
-            bar.bar.update(first)
+    compile_s = 0.0
+    if first < config.iterations:  # a resumed tune past its last iteration needs no gradient
+        if progress:
+            print(
+                f"jaxquad tune: compiling the gradient of {config.batch} vehicles x {steps} steps",
+                file=sys.stderr,
+                flush=True,
+            )
+        compile_start = time.perf_counter()
+        gradient.compile(jnp.asarray(theta0, dtype), batches(0))
+        compile_s = time.perf_counter() - compile_start
+    started = time.perf_counter()
+    bar = Progress(config.iterations, progress, terminal_only=False, desc="tune", unit="it")
+    if bar.bar is not None:
+        bar.bar.update(first)
     try:
         for i in range(first, config.iterations):
             value, grad = gradient(jnp.asarray(theta, dtype), batches(i))
