@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -15,7 +16,8 @@ import pytest
 from helpers import run
 
 from jaxquad.errors import UserError
-from jaxquad.sweep import default_study, sample_vehicles
+from jaxquad.sweep import default_study, engine, sample_vehicles
+from jaxquad.tuning import run as tuning_run
 from jaxquad.tuning import tune_config
 from jaxquad.tuning.objective import coordinates, input_arrays, make_objective, start_gains
 
@@ -77,16 +79,37 @@ def test_the_objective_gradient_matches_finite_differences():
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-9 * np.max(np.abs(fd)))
 
 
-def test_a_tuning_run_end_to_end(tmp_path):
+def test_a_tuning_run_end_to_end(tmp_path, monkeypatch):
     """A small study tuned by Adam with a random-search baseline: the objective on the
     tuning batch falls, the baseline flies as many candidates as there are iterations, the
     outputs are written, and the tuned gains file, read back by `jaxquad sweep --gains`, gives
-    the held-out 'after' summary exactly; `simulate --gains` flies them."""
+    the held-out 'after' summary exactly; `simulate --gains` flies them. The baseline's and
+    the evaluation's programs all compile beside the gradient's, in another thread."""
     config = tmp_path / "study.toml"
     config.write_text(SMALL)
     out = tmp_path / "tuned"
-    rc, stdout, err = run(["tune", "--config", config, "--out", out, "--baseline", "random"])
+    compiles = []  # (compiled a new program, in the main thread)
+
+    def recorded(compile_):
+        def wrapper(self, *args):
+            before = len(getattr(self, "compiled", None) or ())
+            result = compile_(self, *args)
+            new = len(self.compiled) > before
+            compiles.append((type(self).__name__, new, threading.current_thread() is main))
+            return result
+
+        return wrapper
+
+    main = threading.main_thread()
+    with monkeypatch.context() as patch:
+        patch.setattr(tuning_run._Program, "compile", recorded(tuning_run._Program.compile))
+        patch.setattr(engine._Engine, "compile", recorded(engine._Engine.compile))
+        rc, stdout, err = run(["tune", "--config", config, "--out", out, "--baseline", "random"])
     assert rc == 0, err
+    new = [(name, in_main) for name, is_new, in_main in compiles if is_new]
+    # The evaluation's objective, the sweep flight and the baseline's two generation sizes.
+    assert sorted(name for name, _ in new) == ["_Engine", "_Program", "_Program", "_Program"]
+    assert not [c for c in new if c[1]], new
     assert "mean settle time" in stdout and "random" in stdout
     for name in ("gains.toml", "study.toml", "summary.json", "history.csv", "loss.png"):
         assert (out / name).stat().st_size > 0, name

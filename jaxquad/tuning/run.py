@@ -12,6 +12,7 @@ import os
 import platform
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +25,8 @@ from jaxquad.errors import UserError
 from jaxquad.integrate import COMPILER_OPTIONS
 from jaxquad.io import _atomic_write
 from jaxquad.multirotor.params import toml_value
-from jaxquad.sweep.engine import _check_precision, simulate_vehicles
+from jaxquad.sweep.engine import _check_precision, _engine, simulate_vehicles
+from jaxquad.sweep.recorder import study_gains
 from jaxquad.sweep.sampling import sample_vehicles
 from jaxquad.sweep.study import Study, _dtype, _fingerprint, study_to_toml
 from jaxquad.sweep.summary import _json_safe, summarize
@@ -140,31 +142,68 @@ def gains_toml(study: Study, gains: dict[str, Any], note: str) -> str:
     )
 
 
+class _Program:
+    """A jitted function compiled ahead of its calls, one executable per shape of its
+    arguments: `compile` can then run in a thread beside another program's compile."""
+
+    def __init__(self, fn):
+        self.fn = jax.jit(fn, compiler_options=COMPILER_OPTIONS)
+        self.compiled: dict[Any, Any] = {}
+
+    @staticmethod
+    def _key(args) -> Any:
+        leaves, tree = jax.tree.flatten(args)
+        return tree, tuple((np.shape(x), np.result_type(x)) for x in leaves)
+
+    def compile(self, *args) -> Any:
+        key = self._key(args)
+        if key not in self.compiled:
+            self.compiled[key] = self.fn.lower(*args).compile()
+        return self.compiled[key]
+
+    def __call__(self, *args):
+        return self.compile(*args)(*args)
+
+
 class _Evaluator:
     """The held-out evaluation of some gains: the study's own sweep (its seed, `eval_n`
     vehicles, its duration) and the objective's parts on the same vehicles (one compiled
     flight for every set of gains)."""
 
+    BLOCK = 4096  # vehicles per call of the objective
+
     def __init__(self, study: Study, config: TuneConfig):
         self.study = study.replace(n=config.eval_n or study.n)
         self.config = config
         objective = make_objective(self.study, config, self.study.steps)
-        self.fn = jax.jit(lambda th, x: objective(th, x)[1], compiler_options=COMPILER_OPTIONS)
+        self.fn = _Program(lambda th, x: objective(th, x)[1])
         self.sample = sample_vehicles(self.study)
 
+    def _flown(self, gains: dict[str, Any]) -> Study:
+        return self.study.replace(gains={k: list(np.ravel(v)) for k, v in gains.items()})
+
+    def _calls(self, flown: Study, gains: dict[str, Any]):
+        """The objective's (theta, inputs) for each block of the held-out vehicles."""
+        theta = jnp.asarray(coordinates(flown, self.config).theta(gains), _dtype(flown))
+        for lo in range(0, flown.n, self.BLOCK):
+            block = {k: v[lo : lo + self.BLOCK] for k, v in self.sample.items()}
+            yield theta, input_arrays(flown, block)
+
+    def compile(self, gains: dict[str, Any]) -> None:
+        """Compile the sweep's flight and the objective for the held-out vehicles."""
+        flown = self._flown(gains)
+        _engine(flown, None).compile(self.sample, study_gains(flown))
+        for lo, args in zip(range(0, flown.n, self.BLOCK), self._calls(flown, gains), strict=True):
+            if lo == 0 or lo + self.BLOCK > flown.n:  # the full blocks and the last one
+                self.fn.compile(*args)
+
     def __call__(self, gains: dict[str, Any]) -> dict[str, Any]:
-        study, config, fn, sample = self.study, self.config, self.fn, self.sample
-        n = study.n
-        flown = study.replace(gains={k: list(np.ravel(v)) for k, v in gains.items()})
+        flown = self._flown(gains)
         results = simulate_vehicles(flown)
         summary = summarize(flown, results)
-        coords = coordinates(flown, config)
-        theta = jnp.asarray(coords.theta(gains), _dtype(study))
         parts = {k: [] for k in ("cost", "error")}
-        block = 4096
-        for lo in range(0, n, block):
-            inputs = input_arrays(flown, {k: v[lo : lo + block] for k, v in sample.items()})
-            out = fn(theta, inputs)
+        for theta, inputs in self._calls(flown, gains):
+            out = self.fn(theta, inputs)
             for k in parts:
                 parts[k].append(np.asarray(out[k], np.float64))
         cost, error = np.concatenate(parts["cost"]), np.concatenate(parts["error"])
@@ -346,6 +385,8 @@ def tune(
     objective = make_objective(study, config, steps)
     gradient = BlockedGradient(objective, config.batch, GRADIENT_BLOCK)
     batches = _Batches(study, config, config.iterations)
+    evaluate = _Evaluator(study, config)
+    baseline_fn = None if config.baseline == "none" else _baseline_program(study, config, steps)
     vehicle_steps = config.batch * steps
     history: list[dict[str, Any]] = []
     labels = coords.labels()
@@ -388,7 +429,14 @@ def tune(
                 flush=True,
             )
         compile_start = time.perf_counter()
-        gradient.compile(jnp.asarray(theta0, dtype), batches(0))
+        # The baseline's and the held-out evaluation's programs compile in a thread beside
+        # the gradient's (XLA compiles without Python's lock; the gradient's is the longest).
+        with ThreadPoolExecutor(1) as pool:
+            others = pool.submit(
+                _compile_others, evaluate, start, baseline_fn, config, theta0, batches
+            )
+            gradient.compile(jnp.asarray(theta0, dtype), batches(0))
+            others.result()
         compile_s = time.perf_counter() - compile_start
     started = time.perf_counter()
     bar = Progress(config.iterations, progress, terminal_only=False, desc="tune", unit="it")
@@ -440,12 +488,13 @@ def tune(
     # 2. The gradient-free baseline on the same vehicle-steps.
     baseline = None
     if config.baseline != "none":
-        baseline = _baseline(study, config, steps, theta0, low, high, batches, record, dtype)
+        baseline = _baseline(
+            baseline_fn, study, config, steps, theta0, low, high, batches, record, dtype
+        )
 
     # 3. Held-out evaluation before and after.
     tuned = start | {k: np.asarray(v, np.float64) for k, v in coords.gains(tuned_theta).items()}
     save_best(tuned_theta, "jaxquad tune: tuned gains")
-    evaluate = _Evaluator(study, config)
     before = evaluate(start)
     after = evaluate(tuned)
     if baseline is not None:
@@ -536,17 +585,43 @@ def _finite(obj):
     return obj
 
 
-def _baseline(study, config, steps, theta0, low, high, batches, record, dtype):
+def _compile_others(evaluate, start, baseline_fn, config, theta0, batches) -> None:
+    """Compile the held-out evaluation and the baseline (their first calls then run)."""
+    evaluate.compile(start)
+    if baseline_fn is not None:
+        dtype = _dtype(evaluate.study)
+        for count in sorted(_candidate_counts(config)):
+            candidates = jnp.asarray(np.repeat(theta0[None], count, axis=0), dtype)
+            baseline_fn.compile(candidates, batches(0))
+
+
+def _baseline_program(study: Study, config: TuneConfig, steps: int) -> _Program:
+    """The baseline's objective of `population` candidate gains on a tuning batch."""
+    objective = make_objective(study, config, steps)
+    return _Program(lambda th, x: objective(th, x)[0])
+
+
+def _generations(config: TuneConfig) -> int:
+    if config.baseline == "cma":
+        return max(1, round(config.iterations / config.population))
+    return math.ceil(config.iterations / config.population)
+
+
+def _candidate_counts(config: TuneConfig) -> set[int]:
+    """The numbers of candidates the baseline flies at once (random search's last
+    generation may be short)."""
+    pop = config.population
+    if config.baseline == "cma":
+        return {pop}
+    return {min(pop, config.iterations - g * pop) for g in range(_generations(config))}
+
+
+def _baseline(fn, study, config, steps, theta0, low, high, batches, record, dtype):
     """Random search or CMA-ES on the tuning batch, `population` candidates per generation
     flown at once (per-vehicle gains), as many candidate flights as gradient iterations
     (random search: a short last generation; CMA-ES: whole generations, the nearest count)."""
-    objective = make_objective(study, config, steps)
-    fn = jax.jit(lambda th, x: objective(th, x)[0], compiler_options=COMPILER_OPTIONS)
     pop = config.population
-    if config.baseline == "cma":
-        generations = max(1, round(config.iterations / pop))
-    else:
-        generations = math.ceil(config.iterations / pop)
+    generations = _generations(config)
     rng = np.random.default_rng(config.seed)
     started = time.perf_counter()
     best = (math.inf, theta0.copy())
