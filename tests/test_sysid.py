@@ -313,13 +313,17 @@ def test_shooting_loss_is_the_fitted_loss(flight):
 @pytest.mark.slow
 def test_extended_model_and_mass(flight):
     """Full inertia tensor, body drag and motor lag fitted too (noise-free); with the mass
-    free as well every force scales together, so the mass is held and the ratios reported."""
+    free as well every force scales together, so the mass is held and the ratios reported,
+    without the fit first creeping towards the mass's prior."""
     inertia = np.array([[2.7e-3, 1.5e-4, -1e-4], [1.5e-4, 3.9e-3, 2e-4], [-1e-4, 2e-4, 1.67e-2]])
     truth = TRUE.replace(inertia=inertia, drag=np.array([0.2, 0.25, 0.3]), motor_tau=0.03)
     log = generate_flight(truth, duration=DURATION, rate=RATE, seed=3)
     names = sysid.fit_names("k_thrust,k_torque,inertia_full,drag,motor_tau,mass")
     result = sysid.identify(PRIOR, log, names)
     assert result.held == ("mass",)
+    # The first fit stops once only the prior moves the mass (its last 13 of 30 iterations
+    # before: 50 in all).
+    assert result.iterations < 45, result.iterations
     assert result.identifiable["k_thrust/mass"] == pytest.approx(TRUTH["k_thrust"] / 0.45)
     assert any("mass is held at its prior" in note for note in result.notes)
     for name in names:

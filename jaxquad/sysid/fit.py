@@ -211,7 +211,11 @@ def _identify(
       adam_steps: Adam steps on the parameters from the measured start states before
         Gauss-Newton (0 to skip).
       max_iterations: Levenberg-Marquardt iterations at most (fewer once an iteration lowers
-        the loss by less than 1e-8 of itself, as scipy's least_squares ftol).
+        the loss by less than 1e-8 of itself, as scipy's least_squares ftol, or once the
+        data's part of the loss stays within 1e-8 of itself for two iterations while the
+        parameters' faint prior alone lowers it: a direction the logs do not fix, whose
+        parameter is then held at its prior; with none held, the fit goes on to the first
+        rule).
       max_rows: log rows used by the output-error fit at most (None: all), in windows spread
         evenly over the logs; the cost of each iteration grows with it.
       identifiable_rtol: a parameter whose relative standard error exceeds this is reported as
@@ -335,8 +339,10 @@ def _identify(
     history: list[tuple[str, float]] = []
     u, lin, adam_iterations = _adam(problem, u, z, adam_steps, report, history)
     free = np.array([True] * len(names) + bias_free, bool)
-    u, z, lin, lm_iterations = _levenberg_marquardt(
-        problem, u, z, lin, free, max_iterations, report, history
+    # settle: a fit creeping along a direction the logs do not fix stops there; the analysis
+    # below holds that direction's parameter, or a strict fit finishes (`unfinished`).
+    u, z, lin, lm_iterations, unfinished = _levenberg_marquardt(
+        problem, u, z, lin, free, max_iterations, report, history, settle=True
     )
     iterations = adam_iterations + lm_iterations
     if loss == "huber":
@@ -351,7 +357,7 @@ def _identify(
                 problem.windows, weight=weight0 * jnp.asarray(factor, weight0.dtype)
             )
             lin = problem.linearize(u, z)
-            u, z, lin, more = _levenberg_marquardt(
+            u, z, lin, more, unfinished = _levenberg_marquardt(
                 problem, u, z, lin, free, max_iterations, report, history
             )
             iterations += more
@@ -447,8 +453,8 @@ def _identify(
             u = u.copy()
             u[chosen] = u_prior[chosen]
             lin = problem.linearize(u, z)
-            u, z, lin, extra = _levenberg_marquardt(
-                problem, u, z, lin, free, max_iterations, report, history
+            u, z, lin, extra, unfinished = _levenberg_marquardt(
+                problem, u, z, lin, free, max_iterations, report, history, settle=True
             )
             iterations += extra
             cov, data_loss = covariance(lin, free)
@@ -477,6 +483,13 @@ def _identify(
         # The rest of the direction's members are looked at again, on their own.
         for i in [chosen, *others]:
             settled[i] = True
+
+    if unfinished:  # the last fit stopped on the data alone, and nothing more was held
+        u, z, lin, extra, _ = _levenberg_marquardt(
+            problem, u, z, lin, free, max_iterations, report, history
+        )
+        iterations += extra
+        cov, data_loss = covariance(lin, free)
 
     values_u = np.asarray(u)
     values = coords.values_np(values_u)

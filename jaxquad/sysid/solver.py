@@ -214,11 +214,21 @@ class _Problem:
         return hess, scores
 
 
-def _levenberg_marquardt(problem, u, z, lin, free, max_iterations, report, history, tol=1e-8):
-    """Levenberg-Marquardt from (u, z); returns (u, z, lin, iterations)."""
+def _levenberg_marquardt(
+    problem, u, z, lin, free, max_iterations, report, history, tol=1e-8, settle=False
+):
+    """Levenberg-Marquardt from (u, z); returns (u, z, lin, iterations, settled).
+
+    It stops once an iteration lowers the loss by less than `tol` of it (least_squares'
+    ftol). settle: also once the data's part of the loss changed by less than `tol` of it
+    in two iterations in a row, while the parameters' faint prior still lowers the loss
+    (settled is then True): the steps then creep along a direction that the logs do not fix,
+    which the identifiability analysis holds at its prior (or a strict fit finishes).
+    """
     lam = 1e-3
     loss = problem.loss(u, z, lin)
     iterations = 0
+    flat = 0  # iterations in a row with the data's loss unchanged
     for it in range(max_iterations):
         improved = False
         for _ in range(10):
@@ -235,6 +245,7 @@ def _levenberg_marquardt(problem, u, z, lin, free, max_iterations, report, histo
         if not improved:
             break
         change = loss - new
+        data_change = abs(lin.data - lin_new.data)
         step_size = float(np.max(np.abs(u_new - u)))
         u, z, lin, loss = u_new, z_new, lin_new, new
         lam = max(lam / 3.0, 1e-9)
@@ -243,8 +254,11 @@ def _levenberg_marquardt(problem, u, z, lin, free, max_iterations, report, histo
         # Converged once the loss falls by less than tol of itself (least_squares' ftol):
         # along a direction the logs do not fix, the step stays large while the loss stays put.
         if change <= tol * loss or step_size < 1e-10:
-            break
-    return u, z, lin, iterations
+            return u, z, lin, iterations, False
+        flat = flat + 1 if data_change <= tol * lin.data else 0
+        if settle and flat >= 2:
+            return u, z, lin, iterations, True
+    return u, z, lin, iterations, False
 
 
 def _adam_optimizer(steps: int, learning_rate: float):
