@@ -89,16 +89,18 @@ def plain_step(
     dt: Array,
     method: Tableau,
     air_fn: Callable[[Array, Any], Any] = no_air,
+    rolled: bool = False,
 ) -> State | EulerState:
     """One step of the state pytree (one vehicle, or a block in the component-first layout);
-    air_fn(t, stage): the air velocity at a stage (`jaxquad.wind`)."""
+    air_fn(t, stage): the air velocity at a stage (`jaxquad.wind`); rolled: the RK stages as
+    one scan (`jaxquad.integrate.rk.rk_step`)."""
 
     def field(tt, stage):
         command = command_fn(tt, stage)
         air = air_fn(tt, stage)
         return stage_derivative(params, inv_inertia, stage, command, air, False), command
 
-    new, command = rk_step(field, state, t, dt, method)
+    new, command = rk_step(field, state, t, dt, method, rolled=rolled)
     return finish_step(params, new, command)
 
 

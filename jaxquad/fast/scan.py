@@ -74,7 +74,7 @@ def scan_rollout(
         like = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state0)
         to_carry, from_carry = pack, lambda x: unpack(x, like)
 
-        def advance(params, inv_inertia, state, fn, t, dt, air_fn):
+        def advance(params, inv_inertia, state, fn, t, dt, air_fn, rolled=False):
             per_stage = policy is not None  # an array command is the same at every stage
             return packed_step(
                 params, inv_inertia, state, like, fn, t, dt, method_, per_stage, air_fn
@@ -82,8 +82,14 @@ def scan_rollout(
     else:
         to_carry = from_carry = _same
 
-        def advance(params, inv_inertia, state, fn, t, dt, air_fn):
-            return plain_step(params, inv_inertia, state, fn, t, dt, method_, air_fn)
+        def advance(params, inv_inertia, state, fn, t, dt, air_fn, rolled=False):
+            return plain_step(params, inv_inertia, state, fn, t, dt, method_, air_fn, rolled)
+
+    # Derivatives of a step whose stages share nothing (a policy's command, a wrench of the
+    # state) trace the stage once, its stages a scan: the crazyflie's gradient compiles a
+    # third faster at the same speed. A wrench of the command alone stays unrolled, where
+    # XLA computes it once for the four stages (benchmarks/RESULTS.md).
+    rolled = policy is not None or wrench_depends_on_state(params)
 
     def advance_derivative(params, inv_inertia, state, fn, t, dt, air_fn):
         # Every parameter as wide as the block: the derivative of a step with respect to a
@@ -92,7 +98,7 @@ def scan_rollout(
         if vehicles is not None:
             params, inv_inertia = jax.tree.map(lambda x: widen(x, vehicles), (params, inv_inertia))
             params = per_rotor(params)
-        return advance(params, inv_inertia, state, fn, t, dt, air_fn)
+        return advance(params, inv_inertia, state, fn, t, dt, air_fn, rolled)
 
     def through_air(advance):
         # The wind's memory is read at every stage and advanced after the step.

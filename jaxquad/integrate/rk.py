@@ -7,6 +7,7 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 
 from jaxquad.multirotor.params import Params
 from jaxquad.multirotor.rotors import saturate
@@ -61,13 +62,19 @@ def rk_step(
     dt: Any,
     method: Tableau,
     between: Callable[[Any], Any] = _same,
+    rolled: bool = False,
 ) -> tuple[Any, Any]:
     """One step of dx/dt = f(t, x), where ``field(t, x) = (f(t, x), aux)``.
 
     Returns the new x and the aux of the last stage (the command that acted at the end of
     the step). `between` is applied to each stage's state after the first and to each
     stage's derivative (the fast layer's barriers; the identity leaves the values as they are).
+    rolled: the stages after the first as one `lax.scan`, for a tableau whose stages each
+    read only the stage before (RK4): the stage is traced and compiled once, not once per
+    stage; the same arithmetic in the same order (other tableaus run unrolled).
     """
+    if rolled and _chained(method):
+        return _rolled_step(field, x, t, dt, method, between)
     ks: list[Any] = []
     aux = None
     for i, c_i in enumerate(method.c):
@@ -77,6 +84,40 @@ def rk_step(
         k, aux = field(t + c_i * dt, xi)
         ks.append(between(k))
     return _axpy(x, dt, zip(method.b, ks, strict=True)), aux
+
+
+def _chained(method: Tableau) -> bool:
+    """Whether each stage after the first reads the stage before it alone (and b has no
+    zero), so that a scan over the stages carries one stage derivative and the sum."""
+    rows = method.a[1:]
+    return (
+        len(method.c) > 1
+        and all(a[-1] != 0.0 and all(v == 0.0 for v in a[:-1]) for a in rows)
+        and all(b != 0.0 for b in method.b)
+    )
+
+
+def _rolled_step(field, x, t, dt, method: Tableau, between) -> tuple[Any, Any]:
+    def scaled(coefs):  # each stage's coefficient times dt, as the unrolled step rounds it
+        return jnp.stack([jnp.asarray(c * dt) for c in coefs])
+
+    a = scaled([row[-1] for row in method.a[1:]])
+    b = scaled(method.b)
+    c = scaled(method.c)
+    k, aux = field(t + c[0], x)
+    k = between(k)
+    total = jax.tree.map(lambda xi, ki: xi + b[0] * ki, x, k)
+
+    def stage(carry, i):
+        k, total, _ = carry
+        xi = between(jax.tree.map(lambda xx, kk: xx + a[i - 1] * kk, x, k))
+        k, aux = field(t + c[i], xi)
+        k = between(k)
+        total = jax.tree.map(lambda s, kk: s + b[i] * kk, total, k)
+        return (k, total, aux), None
+
+    (_, total, aux), _ = jax.lax.scan(stage, (k, total, aux), jnp.arange(1, len(method.c)))
+    return total, aux
 
 
 def finish_step(params: Params, state: State | EulerState, command: Any) -> State | EulerState:
