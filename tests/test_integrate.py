@@ -1,6 +1,7 @@
 """Integrators and rollouts: accuracy order, the seed scenario, batching, gradients, compilation."""
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -808,3 +809,40 @@ def test_per_vehicle_policy_leaves_fly_each_vehicle_on_its_own_gains():
         jq.batch_rollout(p, s0, pd, dt, steps=steps, policy_axes=axes)
     with pytest.raises(ValueError, match="policy_axes: each axis must be 0 or None"):
         jq.batch_rollout(p, s0, pd, dt, steps=steps, policy_axes=1)
+
+
+def test_rk4_stages_as_a_scan_give_the_unrolled_steps_arithmetic():
+    """`rk_step(..., rolled=True)` (RK4's stages as one scan, which the derivative code of a
+    step whose stages share nothing uses) gives the unrolled step's state, last-stage aux
+    and gradient to rounding, on a nonlinear field of a pytree state; a tableau that is not
+    a chain (Euler, one stage) runs unrolled."""
+    from jaxquad.integrate.rk import rk_step, tableau
+
+    def field(t, x):
+        k = {"a": jnp.sin(x["b"]) * (1.0 + t), "b": -(x["a"] ** 3) + jnp.cos(3.0 * t) * x["b"]}
+        return k, x["a"] * x["b"]
+
+    x0 = {"a": jnp.array([0.3, -1.2, 2.0]), "b": jnp.array([1.1, 0.4, -0.7])}
+
+    @functools.partial(jax.jit, static_argnames=("method", "rolled"))
+    def steps(x, method, rolled):
+        aux = None
+        for i in range(3):
+            x, aux = rk_step(field, x, 0.1 * i, jnp.asarray(0.1), tableau(method), rolled=rolled)
+        return x, aux
+
+    for method in ("rk4", "euler"):
+        a, b = steps(x0, method, False), steps(x0, method, True)
+        for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+            np.testing.assert_allclose(v, u, rtol=1e-14, atol=1e-15)
+    assert float(jnp.max(jnp.abs(a[0]["a"] - x0["a"]))) > 0.05  # the steps did something
+
+    def loss(x, rolled):
+        y, aux = steps(x, "rk4", rolled)
+        return jnp.sum(y["a"] ** 2) + jnp.sum(y["b"]) + jnp.sum(aux)
+
+    g = jax.grad(loss)(x0, False)
+    g_rolled = jax.grad(loss)(x0, True)
+    for u, v in zip(jax.tree.leaves(g), jax.tree.leaves(g_rolled), strict=True):
+        assert float(jnp.max(jnp.abs(u))) > 0
+        np.testing.assert_allclose(v, u, rtol=1e-13, atol=1e-15)
