@@ -153,7 +153,7 @@ class _Program:
     @staticmethod
     def _key(args) -> Any:
         leaves, tree = jax.tree.flatten(args)
-        return tree, tuple((np.shape(x), np.result_type(x)) for x in leaves)
+        return tree, tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves)
 
     def compile(self, *args) -> Any:
         key = self._key(args)
