@@ -386,7 +386,7 @@ def tune(
     gradient = BlockedGradient(objective, config.batch, GRADIENT_BLOCK)
     batches = _Batches(study, config, config.iterations)
     evaluate = _Evaluator(study, config)
-    baseline_fn = None if config.baseline == "none" else _baseline_program(study, config, steps)
+    baseline_fn = None if config.baseline == "none" else _baseline_program(objective)
     vehicle_steps = config.batch * steps
     history: list[dict[str, Any]] = []
     labels = coords.labels()
@@ -488,9 +488,7 @@ def tune(
     # 2. The gradient-free baseline on the same vehicle-steps.
     baseline = None
     if config.baseline != "none":
-        baseline = _baseline(
-            baseline_fn, study, config, steps, theta0, low, high, batches, record, dtype
-        )
+        baseline = _baseline(baseline_fn, config, steps, theta0, low, high, batches, record, dtype)
 
     # 3. Held-out evaluation before and after.
     tuned = start | {k: np.asarray(v, np.float64) for k, v in coords.gains(tuned_theta).items()}
@@ -595,9 +593,8 @@ def _compile_others(evaluate, start, baseline_fn, config, theta0, batches) -> No
             baseline_fn.compile(candidates, batches(0))
 
 
-def _baseline_program(study: Study, config: TuneConfig, steps: int) -> _Program:
+def _baseline_program(objective) -> _Program:
     """The baseline's objective of `population` candidate gains on a tuning batch."""
-    objective = make_objective(study, config, steps)
     return _Program(lambda th, x: objective(th, x)[0])
 
 
@@ -616,7 +613,7 @@ def _candidate_counts(config: TuneConfig) -> set[int]:
     return {min(pop, config.iterations - g * pop) for g in range(_generations(config))}
 
 
-def _baseline(fn, study, config, steps, theta0, low, high, batches, record, dtype):
+def _baseline(fn, config, steps, theta0, low, high, batches, record, dtype):
     """Random search or CMA-ES on the tuning batch, `population` candidates per generation
     flown at once (per-vehicle gains), as many candidate flights as gradient iterations
     (random search: a short last generation; CMA-ES: whole generations, the nearest count)."""
