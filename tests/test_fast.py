@@ -221,6 +221,37 @@ def test_closed_loop_batch_equals_vmap_of_the_plain_loop(precision):
     _close(got, want, precision.tol(1e-10, 2e-5))
 
 
+def test_closed_loops_scan_the_stages_with_the_unrolled_steps_states(monkeypatch):
+    """A closed loop on the packed step runs RK4's stages as one scan (one more loop in the
+    program, the stage traced once) and gives the unrolled step's states to rounding
+    (float64), for a policy evaluated at every stage (PD, SE(3)) and a held one."""
+    from jaxquad.fast import scan
+
+    params = jq.preset("crazyflie")
+    s0 = _states(params, 5, seed=3)
+    s0 = s0.replace(omega=0.3 * s0.omega, rotor_speed=jnp.full((5, 4), 2000.0))
+    se3 = jq.control.make_controller("se3", params)
+    policies = {
+        "pd": jq.make_pd_hover(params),
+        "se3": se3,
+        "held": jq.control.sample_and_hold(se3, 250.0),
+    }
+
+    def fly(policy):
+        jax.clear_caches()  # the traces of scan_rollout's jit would not see the switch
+        fn = jax.jit(lambda s: jq.batch_rollout(params, s, policy, 2e-3, steps=40, save="final"))
+        return fn(s0), fn.lower(s0).as_text().count("stablehlo.while")
+
+    for name, policy in policies.items():
+        monkeypatch.setattr(scan, "ROLLED_CLOSED_LOOPS", True)
+        rolled, rolled_loops = fly(policy)
+        monkeypatch.setattr(scan, "ROLLED_CLOSED_LOOPS", False)
+        unrolled, unrolled_loops = fly(policy)
+        assert rolled_loops == unrolled_loops + 1, name
+        _close(rolled, unrolled, 1e-12)
+        assert float(jnp.max(jnp.abs(rolled.pos - s0.pos))) > 1e-3, name  # the vehicles moved
+
+
 @pytest.mark.slow
 def test_held_policies_sample_all_vehicles_under_one_branch_as_each_alone():
     """batch_rollout samples a `SampleAndHold` for all vehicles under one `lax.cond` (its

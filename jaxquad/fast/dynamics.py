@@ -140,13 +140,14 @@ def packed_step(
     method: Tableau,
     per_stage: bool,
     air_fn: Callable[[Array, Any], Any] = no_air,
+    rolled: bool = False,
 ) -> Array:
     """`plain_step` on a packed component-first state x ((components, N)), for batches: the
     same arithmetic in the same order, with each stage's state, command and derivative one
     array behind a barrier, updated in one kernel. (XLA:CPU still fuses the stage state's
     x + a dt k into each kernel that reads its rows: benchmarks/RESULTS.md.) per_stage:
     whether command_fn computes the command at each stage (a policy; an array command is one
-    value per step)."""
+    value per step); rolled: the stages as one scan (`jaxquad.integrate.rk.rk_step`)."""
 
     def field(tt, xi):
         stage = unpack(xi, like)
@@ -158,5 +159,5 @@ def packed_step(
             air = _keep(air)
         return pack(stage_derivative(params, inv_inertia, stage, command, air, True)), command
 
-    new, command = rk_step(field, x, t, dt, method, between=_keep)
+    new, command = rk_step(field, x, t, dt, method, between=_keep, rolled=rolled)
     return pack(finish_step(params, unpack(new, like), command))

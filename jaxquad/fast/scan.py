@@ -75,9 +75,11 @@ def scan_rollout(
         to_carry, from_carry = pack, lambda x: unpack(x, like)
 
         def advance(params, inv_inertia, state, fn, t, dt, air_fn, rolled=False):
+            # (forward only: derivatives take the plain step and its `rolled`)
             per_stage = policy is not None  # an array command is the same at every stage
+            scan_stages = per_stage and ROLLED_CLOSED_LOOPS
             return packed_step(
-                params, inv_inertia, state, like, fn, t, dt, method_, per_stage, air_fn
+                params, inv_inertia, state, like, fn, t, dt, method_, per_stage, air_fn, scan_stages
             )
     else:
         to_carry = from_carry = _same
@@ -199,6 +201,11 @@ def wrench_depends_on_state(params: Params) -> bool:
         terms.motor_lag or terms.drag or terms.rotor_drag or terms.gyroscopic or terms.ground_effect
     )
 
+
+# Closed loops run RK4's stages as one scan, the stage traced and compiled once: a policy
+# evaluated at every stage compiles in 0.5-0.6x the time at the same speed, a held one in
+# 0.7-0.85x at 0.93-1.0x (benchmarks/RESULTS.md). Open loops stay unrolled (0.8-0.95x).
+ROLLED_CLOSED_LOOPS = True
 
 # Forward blocks: with each block's step loop one kernel (`XLA_FLAGS`), small blocks that
 # stay in L1 win; without, each kernel's dispatch costs the same for any block and larger
