@@ -203,8 +203,9 @@ def wrench_depends_on_state(params: Params) -> bool:
 
 
 # Closed loops run RK4's stages as one scan, the stage traced and compiled once: a policy
-# evaluated at every stage compiles in 0.5-0.6x the time at the same speed, a held one in
-# 0.7-0.85x at 0.93-1.0x (benchmarks/RESULTS.md). Open loops stay unrolled (0.8-0.95x).
+# evaluated at every stage compiles in 0.4-0.6x the time at the same speed, a held one in
+# 0.7-0.85x at 0.93-1.0x (benchmarks/RESULTS.md). Open loops stay unrolled (the scan ran
+# them 0.8-0.95x as fast).
 ROLLED_CLOSED_LOOPS = True
 
 # Forward blocks: with each block's step loop one kernel (`XLA_FLAGS`), small blocks that
