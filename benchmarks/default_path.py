@@ -19,7 +19,8 @@ the two programs' timed runs alternate.
   crazyflie preset (dt 2 ms);
 - the batch over 2 CPU devices (a child with ``--xla_force_host_platform_device_count=2``):
   one device, and inputs placed with a NamedSharding given to ``batch_rollout(...,
-  mesh=mesh)`` and to a plain `jax.jit` (which splits the vehicles as the inputs are);
+  mesh=mesh)`` and to a plain `jax.jit` (which splits the vehicles as the inputs are), the
+  three compiled first and their timed runs interleaved;
 - the crazyflie open loop and SE(3) held as plain calls (``jq.batch_rollout(...)`` with no jit
   of the caller's: jaxquad's own jit; the first call compiles);
 - the README Quickstart's sweep (``jaxquad sweep --n 10000 --duration 5 --seed 0``): its
@@ -71,6 +72,26 @@ def measure(name, fn, args, vehicle_steps, repeats=REPEATS, also_options=True):
     for key in variants:
         out[key]["rate"] = vehicle_steps / statistics.median(times[key]) / 1e6
         print(key, out[key], file=sys.stderr, flush=True)
+
+
+def measure_together(cases, vehicle_steps, repeats=REPEATS):
+    # Programs whose rates are compared with each other (the device rows): all compiled
+    # first, then their timed runs interleaved, so none gets the quieter minutes.
+    compiled, times = {}, {}
+    for name, (fn, args) in cases.items():
+        start = time.perf_counter()
+        compiled[name] = jax.jit(fn).lower(*args).compile(), args
+        out[name] = {"compile_s": time.perf_counter() - start}
+        jax.block_until_ready(compiled[name][0](*args))
+        times[name] = []
+    for _ in range(repeats):
+        for name, (run, args) in compiled.items():
+            t = time.perf_counter()
+            jax.block_until_ready(run(*args))
+            times[name].append(time.perf_counter() - t)
+    for name in cases:
+        out[name]["rate"] = vehicle_steps / statistics.median(times[name]) / 1e6
+        print(name, out[name], file=sys.stderr, flush=True)
 
 
 def measure_call(name, call, vehicle_steps, repeats=REPEATS):
@@ -187,11 +208,13 @@ for n in (1000, 10000):
     s0 = batch(seed, n)
     w = jnp.full((n, 1000, 4), float(jq.hover_speed(seed)) * 1.01, jnp.float32)
     fly = lambda s, c: jq.batch_rollout(seed, s, c, 1e-3, save="final")  # noqa: E731
-    measure(f"one_device_{n}", fly, (s0, w), n * 1000, also_options=False)
     placed = (jax.device_put(s0, place), jax.device_put(w, place))  # as a user places them
-    measure(f"mesh_{n}", lambda s, c: jq.batch_rollout(seed, s, c, 1e-3, save="final", mesh=mesh),
-            placed, n * 1000, also_options=False)
-    measure(f"jit_following_{n}", fly, placed, n * 1000, also_options=False)
+
+    def with_mesh(s, c):
+        return jq.batch_rollout(seed, s, c, 1e-3, save="final", mesh=mesh)
+
+    measure_together({f"one_device_{n}": (fly, (s0, w)), f"mesh_{n}": (with_mesh, placed),
+                      f"jit_following_{n}": (fly, placed)}, n * 1000)
 print(json.dumps(out))
 """
 
