@@ -47,6 +47,9 @@ import jax, jax.numpy as jnp, numpy as np
 from jaxquad import control
 
 REPEATS = int(sys.argv[2])
+sys.path.insert(0, sys.argv[3])  # benchmarks/
+from measure import interleaved_times
+
 out = {"xla_flags": __import__("os").environ.get("XLA_FLAGS", "")}
 
 
@@ -57,41 +60,33 @@ def measure(name, fn, args, vehicle_steps, repeats=REPEATS, also_options=True):
     variants = {name: None}
     if also_options:
         variants[name + "_options"] = dict(jq.COMPILER_OPTIONS)
-    compiled, times = {}, {}
+    compiled = {}
     for key, options in variants.items():
         start = time.perf_counter()
         compiled[key] = jax.jit(fn, compiler_options=options).lower(*args).compile()
         out[key] = {"compile_s": time.perf_counter() - start}
         jax.block_until_ready(compiled[key](*args))
-        times[key] = []
-    for _ in range(repeats):
-        for key in variants:
-            t = time.perf_counter()
-            jax.block_until_ready(compiled[key](*args))
-            times[key].append(time.perf_counter() - t)
-    for key in variants:
-        out[key]["rate"] = vehicle_steps / statistics.median(times[key]) / 1e6
+    timed(compiled, {key: args for key in variants}, vehicle_steps, repeats)
+
+
+def timed(compiled, args, vehicle_steps, repeats):
+    # Each program's rate from timed runs interleaved with the others' (`measure`).
+    runs = [lambda c=c, a=args[key]: jax.block_until_ready(c(*a)) for key, c in compiled.items()]
+    for key, times in zip(compiled, interleaved_times(runs, repeats, float("inf")), strict=True):
+        out[key]["rate"] = vehicle_steps / statistics.median(times) / 1e6
         print(key, out[key], file=sys.stderr, flush=True)
 
 
 def measure_together(cases, vehicle_steps, repeats=REPEATS):
     # Programs whose rates are compared with each other (the device rows): all compiled
     # first, then their timed runs interleaved, so none gets the quieter minutes.
-    compiled, times = {}, {}
+    compiled = {}
     for name, (fn, args) in cases.items():
         start = time.perf_counter()
-        compiled[name] = jax.jit(fn).lower(*args).compile(), args
+        compiled[name] = jax.jit(fn).lower(*args).compile()
         out[name] = {"compile_s": time.perf_counter() - start}
-        jax.block_until_ready(compiled[name][0](*args))
-        times[name] = []
-    for _ in range(repeats):
-        for name, (run, args) in compiled.items():
-            t = time.perf_counter()
-            jax.block_until_ready(run(*args))
-            times[name].append(time.perf_counter() - t)
-    for name in cases:
-        out[name]["rate"] = vehicle_steps / statistics.median(times[name]) / 1e6
-        print(name, out[name], file=sys.stderr, flush=True)
+        jax.block_until_ready(compiled[name](*args))
+    timed(compiled, {name: args for name, (_, args) in cases.items()}, vehicle_steps, repeats)
 
 
 def measure_call(name, call, vehicle_steps, repeats=REPEATS):
@@ -166,7 +161,6 @@ measure("gradient_crazyflie", jax.value_and_grad(cf_loss), (cf_per_vehicle, s0, 
         repeats=3, also_options=False)
 
 try:
-    sys.path.insert(0, sys.argv[3])  # benchmarks/
     from peers import crazyflow_sim
     from crazyflow.control import Control
     from crazyflow.sim import Sim

@@ -20,6 +20,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+from measure import interleaved_times
 
 import jaxquad as jq
 from jaxquad.bench import machine_info
@@ -70,8 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     results: dict = {}
     for k in range(args.rounds):
         for name, fn in cases.items():
-            # Both variants compiled, then their timed runs interleaved: neither gets the
-            # quieter seconds of this noisy machine.
+            # Both variants compiled, then their timed runs interleaved (`measure`).
             compiled = {}
             for variant in ("unrolled", "rolled"):
                 scan.ROLLED_CLOSED_LOOPS = variant == "rolled"
@@ -85,11 +85,12 @@ def main(argv: list[str] | None = None) -> int:
                     variant, {"compile_s": [], "s": [], "steps": steps}
                 )
                 results[name][variant]["compile_s"].append(compile_s)
-            for _ in range(args.repeats):
-                for variant, (f, inputs) in compiled.items():
-                    t = time.perf_counter()
-                    jax.block_until_ready(f(*inputs))
-                    results[name][variant]["s"].append(time.perf_counter() - t)
+            runs = [
+                lambda f=f, inputs=inputs: jax.block_until_ready(f(*inputs))
+                for f, inputs in compiled.values()
+            ]
+            for variant, times in zip(compiled, interleaved_times(runs, args.repeats), strict=True):
+                results[name][variant]["s"].extend(times)
             print(
                 k,
                 name,
