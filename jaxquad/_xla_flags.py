@@ -29,9 +29,20 @@ and other programs in the process were measured no slower with it (`benchmarks/R
 from __future__ import annotations
 
 import os
+import types
 import warnings
+from collections.abc import Mapping
+from typing import Any
 
-__all__ = ["XLA_FLAGS", "OPT_OUT", "arrange", "use_xla_flags", "small_loops", "warn_if_missing"]
+__all__ = [
+    "COMPILER_OPTIONS",
+    "XLA_FLAGS",
+    "OPT_OUT",
+    "arrange",
+    "use_xla_flags",
+    "small_loops",
+    "warn_if_missing",
+]
 
 _SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
 # (name looked for in the user's XLA_FLAGS, the flag added when it is absent)
@@ -43,6 +54,20 @@ XLA_FLAGS = " ".join(flag for _, flag in _FLAGS)
 OPT_OUT = "JAXQUAD_XLA_FLAGS"  # "0" (or "off", "false", "no"): leave XLA_FLAGS alone
 
 _state = {"warned": False}
+
+# XLA options for the top-level `jax.jit` of a program built on jaxquad
+# (``jax.jit(f, compiler_options=jaxquad.COMPILER_OPTIONS)``; JAX accepts compiler options on
+# the outermost jit only). `batch_rollout` called outside any trace compiles with them, as do
+# jaxquad's own programs (the sweep, identification, the benchmark); a rollout inside your
+# own jit cannot carry them. Only XLA's CPU compiler reads them:
+# - XLA's elemental fusion emitters instead of its MLIR ones: rollouts compile in less time
+#   and their kernels run as fast (as a flag they slowed optax loops, so they are not one);
+# - 512-bit vectors where the CPU has them (AVX-512; XLA prefers 256 bits): faster RK4.
+# Neither changes the states computed. Measurements: benchmarks/RESULTS.md, "Measurements
+# behind the code's choices". Read-only: copy it to change it.
+COMPILER_OPTIONS: Mapping[str, Any] = types.MappingProxyType(
+    {"xla_cpu_use_fusion_emitters": False, "xla_cpu_prefer_vector_width": 512}
+)
 
 
 def jax_started() -> bool:

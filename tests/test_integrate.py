@@ -554,6 +554,53 @@ def test_an_eager_call_does_not_trace_its_policy_again():
     assert derivative_rule("auto", jq.as_policy(fn), s0, 0.0, 1e-3, batched=False) == "recompute"
 
 
+def test_an_eager_rollout_compiles_with_the_compiler_options_and_a_traced_one_without():
+    """XLA takes compiler options on the outermost jit only (on a nested one they are an
+    error): an eager call compiles with `COMPILER_OPTIONS`, a call under any trace (jit,
+    grad, vmap, or a jit whose inputs are all closed-over constants) without, with the same
+    states."""
+    p = jq.preset("crazyflie")
+    # 5 vehicles, 9 steps: shapes no other test compiles, so each call's compile is counted
+    s0 = jax.tree.map(lambda x: jnp.stack([x] * 5), jq.hover_state(p))
+    w = jnp.broadcast_to(jq.hover_speed(p) * jnp.asarray([1.0, 1.02, 0.98, 1.0]), (5, 9, 4))
+    eager_jit, traced_jit = jq.fast.outermost_run_batch, jq.fast.run_batch
+
+    def sizes():
+        return eager_jit._cache_size(), traced_jit._cache_size()
+
+    eager_before, traced_before = sizes()
+    eager = jq.batch_rollout(p, s0, w, 2e-3, save="final", chunk=None)
+    assert sizes() == (eager_before + 1, traced_before)
+    closed = jax.jit(lambda: jq.batch_rollout(p, s0, w, 2e-3, save="final", chunk=None))()
+    assert sizes() == (eager_before + 1, traced_before + 1)
+    for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(closed), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+
+    def loss(mass):
+        f = jq.batch_rollout(p.replace(mass=mass), s0, w, 2e-3, save="final", chunk=None)
+        return jnp.sum(f.vel[:, 2])
+
+    # Under grad (no jit) the rollout is traced too; its derivative is the finite difference.
+    g = jax.grad(loss)(p.mass)
+    h = 1e-6 * p.mass
+    np.testing.assert_allclose(g, (loss(p.mass + h) - loss(p.mass - h)) / (2 * h), rtol=1e-5)
+    per_vehicle = jax.vmap(lambda s: jq.batch_rollout(p, s, w, 2e-3, save="final", chunk=None))
+    stacked = per_vehicle(jax.tree.map(lambda x: jnp.stack([x, x]), s0))
+    np.testing.assert_allclose(stacked.pos[1], eager.pos, rtol=1e-12, atol=1e-12)
+    assert sizes()[0] == eager_before + 1
+    # One vehicle likewise.
+    one = jax.tree.map(lambda x: x[1], s0)
+    sizes_one = jq.fast.outermost_scan_rollout_jit._cache_size, jq.fast.scan_rollout_jit._cache_size
+    u = w[1, :7]  # 7 steps: a rollout no other test compiles
+    before = [f() for f in sizes_one]
+    alone = jq.rollout(p, one, u, 2e-3, save="final")
+    inside = jax.jit(lambda: jq.rollout(p, one, u, 2e-3, save="final"))()
+    assert [f() for f in sizes_one] == [before[0] + 1, before[1] + 1]
+    np.testing.assert_allclose(alone.pos, inside.pos, rtol=1e-12, atol=1e-12)
+    six = jq.rollout(p, one, w[1], 2e-3, save="final")
+    np.testing.assert_allclose(six.pos, eager.pos[1], rtol=1e-12, atol=1e-12)
+
+
 def test_unstack_splits_and_indexes_to_the_same_values_and_gradients():
     from jaxquad.fast.components import split_components, splitting_components
     from jaxquad.multirotor.state import quat_to_matrix
@@ -973,6 +1020,7 @@ def test_bad_inputs_get_a_one_line_error_before_tracing(case, monkeypatch):
     call, message = _bad_inputs()[case]
     traced = []
     monkeypatch.setattr(jq.fast, "run_batch", lambda *a, **k: traced.append(1))
+    monkeypatch.setattr(jq.fast, "outermost_run_batch", lambda *a, **k: traced.append(1))
     monkeypatch.setattr(jq.fast, "scan_rollout_jit", lambda *a, **k: traced.append(1))
     error = TypeError if case == "not a state" else ValueError
     with pytest.raises(error, match=message) as info:

@@ -21,7 +21,12 @@ Every path gives the values of ``jax.vmap`` of the plain code to rounding (tests
 the measurements behind each choice are in benchmarks/RESULTS.md.
 """
 
-from jaxquad.fast.batch import DERIVATIVE_CHUNK, run_batch, to_batch_last
+from jaxquad.fast.batch import (
+    DERIVATIVE_CHUNK,
+    outermost_run_batch,
+    run_batch,
+    to_batch_last,
+)
 from jaxquad.fast.derivative import DERIVATIVES, ROTOR_SCALARS, derivative_rule
 from jaxquad.fast.devices import batch_mesh, over_devices
 from jaxquad.fast.dynamics import fast_dynamics, plain_step, stage_derivative
@@ -31,6 +36,8 @@ from jaxquad.fast.scan import (
     SHARED_MEMORY_CHUNK,
     SMALL_LOOP_CHUNK,
     forward_chunk,
+    outermost_scan_rollout_jit,
+    outside_traces,
     params_axes,
     save_every,
     scan_rollout_jit,
@@ -49,6 +56,9 @@ __all__ = [
     "derivative_rule",
     "fast_dynamics",
     "forward_chunk",
+    "outermost_run_batch",
+    "outermost_scan_rollout_jit",
+    "outside_traces",
     "over_devices",
     "params_axes",
     "plain_step",

@@ -8,6 +8,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from jaxquad._xla_flags import COMPILER_OPTIONS
 from jaxquad.fast.derivative import with_derivatives_of
 from jaxquad.fast.policy import BatchLastPolicy, BatchLastWind
 from jaxquad.fast.scan import LANES, params_axes, scan_rollout, wrench_depends_on_state
@@ -115,11 +116,7 @@ def _per_vehicle(tree, flags):
 DERIVATIVE_CHUNK = 128
 
 
-@functools.partial(
-    jax.jit,
-    static_argnames=("method", "save", "steps", "chunk", "memory", "derivative", "policy_batched"),
-)
-def run_batch(
+def _run_batch(
     params,
     state0,
     commands,
@@ -153,6 +150,16 @@ def run_batch(
     derivative_chunk = None if chunk is None else max(chunk, DERIVATIVE_CHUNK)
     derivative = functools.partial(run, chunk=derivative_chunk, derivative=True)
     return with_derivatives_of(forward, derivative)(params, state0, commands, policy, dt, t0, wind)
+
+
+_STATIC = ("method", "save", "steps", "chunk", "memory", "derivative", "policy_batched")
+run_batch = jax.jit(_run_batch, static_argnames=_STATIC)
+# The same program as the outermost jit, which alone may carry XLA's compiler options: a
+# batch rollout called outside any trace compiles in less time and runs as fast or faster
+# (benchmarks/RESULTS.md).
+outermost_run_batch = jax.jit(
+    _run_batch, static_argnames=_STATIC, compiler_options=dict(COMPILER_OPTIONS)
+)
 
 
 def blocked_rollout(

@@ -10,8 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import types
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -53,18 +52,9 @@ __all__ = [
 
 Array = jax.Array
 
-# XLA options for the top-level `jax.jit` of a program built on jaxquad
-# (``jax.jit(f, compiler_options=jaxquad.COMPILER_OPTIONS)``; JAX accepts compiler options on
-# the outermost jit only, so rollouts cannot carry them). jaxquad's own programs (the sweep,
-# identification, the benchmark) compile with them. Only XLA's CPU compiler reads them:
-# - XLA's elemental fusion emitters instead of its MLIR ones: rollouts compile in less time
-#   and their kernels run as fast;
-# - 512-bit vectors where the CPU has them (AVX-512; XLA prefers 256 bits): faster RK4.
-# Neither changes the states computed. Measurements: benchmarks/RESULTS.md, "Measurements
-# behind the code's choices". Read-only: copy it to change it.
-COMPILER_OPTIONS: Mapping[str, Any] = types.MappingProxyType(
-    {"xla_cpu_use_fusion_emitters": False, "xla_cpu_prefer_vector_width": 512}
-)
+# XLA options for the top-level `jax.jit` of a program built on jaxquad (see
+# `jaxquad._xla_flags.COMPILER_OPTIONS`).
+COMPILER_OPTIONS = _xla_flags.COMPILER_OPTIONS
 
 # XLA's CPU loop flags (arranged by ``import jaxquad``; see `jaxquad._xla_flags`).
 XLA_FLAGS = _xla_flags.XLA_FLAGS
@@ -314,7 +304,9 @@ def rollout(
     policy, cmd, steps = _policy_or_commands("rollout", commands, steps, save, time_axis=0)
     _check_attitude("rollout", policy, state0, False)
     air = _air("rollout", wind, dt, None, state0.pos.dtype)
-    return _fast.scan_rollout_jit(
+    outermost = _fast.outside_traces(params, state0, cmd, policy, dt, t0, air)
+    run = _fast.outermost_scan_rollout_jit if outermost else _fast.scan_rollout_jit
+    return run(
         params,
         state0,
         cmd,
@@ -397,8 +389,12 @@ def batch_rollout(
     air = _air("batch_rollout", wind, dt, state0.pos.shape[0], state0.pos.dtype)
     policy_batched = _policy_batched(policy, policy_axes, state0)
     _xla_flags.warn_if_missing()
+    placed = _fast.batch_mesh(mesh, state0)
+    # Outside every trace the rollout is the program's outermost jit and compiles with
+    # `COMPILER_OPTIONS`; a mesh's shard_map traces it.
+    outermost = placed is None and _fast.outside_traces(params, state0, cmd, policy, dt, t0, air)
     run = functools.partial(
-        _fast.run_batch,
+        _fast.outermost_run_batch if outermost else _fast.run_batch,
         method=method,
         save=save,
         steps=steps,
@@ -409,7 +405,6 @@ def batch_rollout(
         ),
         policy_batched=policy_batched,
     )
-    placed = _fast.batch_mesh(mesh, state0)
     if placed is not None:
         run = _fast.over_devices(run, *placed, params, state0, cmd, policy, air, policy_batched)
     return run(params, state0, cmd, policy, dt, t0, air)
