@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 
 import jaxquad as jq
 from jaxquad._pytree import pytree_dataclass
-from jaxquad.fast import outermost_scan_rollout_jit, scan_rollout_jit
+from jaxquad.fast import scan_rollout_jit
 
 RECOVERY_PRESETS = ["seed004", "hexacopter", "crazyflie"]
 CONTROLLERS = ["pd", "cascaded", "se3", "lqr"]
@@ -210,13 +210,10 @@ def test_integral_term_removes_the_steady_state_error_of_a_mass_mismatch():
     # The steady state does not depend on the integrator: Euler steps, which compile fast.
     states = jq.rollout(heavy, s0, policy, 1e-3, steps=6000, method="euler")
 
-    def compiled_rollouts():
-        return scan_rollout_jit._cache_size() + outermost_scan_rollout_jit._cache_size()
-
-    compiled = compiled_rollouts()
+    compiled = scan_rollout_jit._cache_size()
     proportional = policy.replace(policy=policy.policy.replace(ki=jnp.zeros(3)))
     without = jq.rollout(heavy, s0, proportional, 1e-3, steps=6000, method="euler")
-    assert compiled_rollouts() == compiled  # a new gain is a new value: no recompilation
+    assert scan_rollout_jit._cache_size() == compiled  # a new gain is a new value: no recompilation
     expected = -0.1 * float(nominal.gravity) / float(policy.policy.kx[2])
     np.testing.assert_allclose(without.pos[-1, 2] - 1.0, expected, rtol=1e-3)
     error = abs(float(states.pos[-1, 2]) - 1.0)

@@ -554,7 +554,7 @@ def test_an_eager_call_does_not_trace_its_policy_again():
     assert derivative_rule("auto", jq.as_policy(fn), s0, 0.0, 1e-3, batched=False) == "recompute"
 
 
-def test_an_eager_rollout_compiles_with_the_compiler_options_and_a_traced_one_without():
+def test_an_eager_batch_rollout_compiles_with_the_compiler_options_and_a_traced_one_without():
     """XLA takes compiler options on the outermost jit only (on a nested one they are an
     error): an eager call compiles with `COMPILER_OPTIONS`, a call under any trace (jit,
     grad, vmap, or a jit whose inputs are all closed-over constants) without, with the same
@@ -588,17 +588,6 @@ def test_an_eager_rollout_compiles_with_the_compiler_options_and_a_traced_one_wi
     stacked = per_vehicle(jax.tree.map(lambda x: jnp.stack([x, x]), s0))
     np.testing.assert_allclose(stacked.pos[1], eager.pos, rtol=1e-12, atol=1e-12)
     assert sizes()[0] == eager_before + 1
-    # One vehicle likewise.
-    one = jax.tree.map(lambda x: x[1], s0)
-    sizes_one = jq.fast.outermost_scan_rollout_jit._cache_size, jq.fast.scan_rollout_jit._cache_size
-    u = w[1, :7]  # 7 steps: a rollout no other test compiles
-    before = [f() for f in sizes_one]
-    alone = jq.rollout(p, one, u, 2e-3, save="final")
-    inside = jax.jit(lambda: jq.rollout(p, one, u, 2e-3, save="final"))()
-    assert [f() for f in sizes_one] == [before[0] + 1, before[1] + 1]
-    np.testing.assert_allclose(alone.pos, inside.pos, rtol=1e-12, atol=1e-12)
-    six = jq.rollout(p, one, w[1], 2e-3, save="final")
-    np.testing.assert_allclose(six.pos, eager.pos[1], rtol=1e-12, atol=1e-12)
 
 
 def test_unstack_splits_and_indexes_to_the_same_values_and_gradients():

@@ -24,6 +24,7 @@ the measurements behind each choice are in benchmarks/RESULTS.md.
 from jaxquad.fast.batch import (
     DERIVATIVE_CHUNK,
     outermost_run_batch,
+    outside_traces,
     run_batch,
     to_batch_last,
 )
@@ -36,8 +37,6 @@ from jaxquad.fast.scan import (
     SHARED_MEMORY_CHUNK,
     SMALL_LOOP_CHUNK,
     forward_chunk,
-    outermost_scan_rollout_jit,
-    outside_traces,
     params_axes,
     save_every,
     scan_rollout_jit,
@@ -57,7 +56,6 @@ __all__ = [
     "fast_dynamics",
     "forward_chunk",
     "outermost_run_batch",
-    "outermost_scan_rollout_jit",
     "outside_traces",
     "over_devices",
     "params_axes",

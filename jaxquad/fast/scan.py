@@ -188,24 +188,9 @@ def scan_rollout(
     return (out, memory_final) if memory else out
 
 
-_STATIC = ("method", "save", "steps", "memory", "derivative")
-scan_rollout_jit = jax.jit(scan_rollout, static_argnames=_STATIC)
-# The same program as the outermost jit, which alone may carry XLA's compiler options: called
-# outside any trace, a rollout compiles in less time (benchmarks/RESULTS.md).
-outermost_scan_rollout_jit = jax.jit(
-    scan_rollout, static_argnames=_STATIC, compiler_options=dict(_xla_flags.COMPILER_OPTIONS)
+scan_rollout_jit = jax.jit(
+    scan_rollout, static_argnames=("method", "save", "steps", "memory", "derivative")
 )
-
-
-def outside_traces(*args: Any) -> bool:
-    """Whether a call runs outside every JAX trace (no jit, grad or vmap around it, no tracer
-    among `args`): its jit is then the program's outermost."""
-    from jax._src import core
-
-    clean = getattr(core, "trace_state_clean", None)
-    if clean is None or not clean():
-        return False
-    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(args))
 
 
 def wrench_depends_on_state(params: Params) -> bool:

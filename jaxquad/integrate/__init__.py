@@ -304,9 +304,7 @@ def rollout(
     policy, cmd, steps = _policy_or_commands("rollout", commands, steps, save, time_axis=0)
     _check_attitude("rollout", policy, state0, False)
     air = _air("rollout", wind, dt, None, state0.pos.dtype)
-    outermost = _fast.outside_traces(params, state0, cmd, policy, dt, t0, air)
-    run = _fast.outermost_scan_rollout_jit if outermost else _fast.scan_rollout_jit
-    return run(
+    return _fast.scan_rollout_jit(
         params,
         state0,
         cmd,
