@@ -751,6 +751,13 @@ policy = jq.sensors.measured(jq.sample_and_hold(jq.make_se3(p), 250.0), 4, vehic
 closed = jq.batch_rollout(batch, s0, policy, 2e-3, steps=steps, save=20)
 closed_split = jq.batch_rollout(batch, s0, policy, 2e-3, steps=steps, save=20, mesh=mesh)
 out["closed_gap"] = gap(closed, closed_split)
+# Eager calls over a mesh are one cached program each: called again, nothing compiles.
+programs = jq.fast.outermost_over_devices._cache_size()
+again = jq.batch_rollout(batch, s0, policy, 2e-3, steps=steps, save=20, mesh=mesh)
+eager_again = jq.batch_rollout(batch, s_placed, w_placed, 2e-3, save="final")
+out["programs"] = programs
+out["recompiled"] = jq.fast.outermost_over_devices._cache_size() - programs
+out["again_gap"] = max(gap(closed_split, again), gap(eager, eager_again))
 fields = jq.wind.Dryden.per_vehicle(jq.wind.dryden([3.0, 0.0, 0.0], turbulence="moderate"), n)
 windy = jq.batch_rollout(batch, s0, w, 2e-3, save="final", wind=fields)
 windy_split = jq.batch_rollout(batch, s0, w, 2e-3, save="final", wind=fields, mesh=mesh)
@@ -790,8 +797,9 @@ def test_batch_rollout_over_several_devices_matches_one_device():
     NamedSharding and a plain jit of placed inputs (Auto or Explicit mesh axes) split the
     vehicles over both devices (outputs sharded), with the states of
     one device to rounding, open loop, closed loop on sensor noise of each vehicle's own key,
-    in turbulence (each vehicle's field from its own key), and gradients to rounding; a batch
-    that does not split evenly is refused with a message."""
+    in turbulence (each vehicle's field from its own key), and gradients to rounding; eager
+    calls over a mesh compile once; a batch that does not split evenly is refused with a
+    message."""
     # Two devices, and the suite's compile flag (the child compares with itself).
     flags = "--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0"
     out = child_json(_MESH_CHILD, env={"XLA_FLAGS": flags})
@@ -800,6 +808,7 @@ def test_batch_rollout_over_several_devices_matches_one_device():
     for key in ("mesh_gap", "eager_gap", "context_gap", "closed_gap", "wind_gap", "shard_map_gap"):
         assert out[key] < 1e-12, (key, out[key])
     assert out["mesh_explicit_gap"] < 1e-12
+    assert out["programs"] >= 3 and out["recompiled"] == 0 and out["again_gap"] == 0
     for key in ("jit_auto", "jit_explicit"):
         assert out[key + "_gap"] < 1e-12 and out[key + "_split"] >= 1, (key, out)
     assert out["jit_unplaced_split"] == 0

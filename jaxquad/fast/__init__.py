@@ -23,13 +23,14 @@ the measurements behind each choice are in benchmarks/RESULTS.md.
 
 from jaxquad.fast.batch import (
     DERIVATIVE_CHUNK,
+    outermost_over_devices,
     outermost_run_batch,
     outside_traces,
     run_batch,
     to_batch_last,
 )
 from jaxquad.fast.derivative import DERIVATIVES, ROTOR_SCALARS, derivative_rule
-from jaxquad.fast.devices import batch_mesh, over_devices
+from jaxquad.fast.devices import batch_mesh, check_split, over_devices
 from jaxquad.fast.dynamics import fast_dynamics, plain_step, stage_derivative
 from jaxquad.fast.policy import BatchLastPolicy, holds_shared_memory
 from jaxquad.fast.scan import (
@@ -52,9 +53,11 @@ __all__ = [
     "BatchLastPolicy",
     "holds_shared_memory",
     "batch_mesh",
+    "check_split",
     "derivative_rule",
     "fast_dynamics",
     "forward_chunk",
+    "outermost_over_devices",
     "outermost_run_batch",
     "outside_traces",
     "over_devices",

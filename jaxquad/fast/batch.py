@@ -11,6 +11,7 @@ import jax.numpy as jnp
 
 from jaxquad._xla_flags import COMPILER_OPTIONS
 from jaxquad.fast.derivative import with_derivatives_of
+from jaxquad.fast.devices import over_devices
 from jaxquad.fast.policy import BatchLastPolicy, BatchLastWind
 from jaxquad.fast.scan import LANES, params_axes, scan_rollout, wrench_depends_on_state
 from jaxquad.multirotor.params import Params, leaf_ndims
@@ -160,6 +161,23 @@ run_batch = jax.jit(_run_batch, static_argnames=_STATIC)
 # (benchmarks/RESULTS.md).
 outermost_run_batch = jax.jit(
     _run_batch, static_argnames=_STATIC, compiler_options=dict(COMPILER_OPTIONS)
+)
+
+
+def _run_over_devices(params, state0, commands, policy, dt, t0, wind=None, *, mesh, axes, **how):
+    run = functools.partial(run_batch, **how)
+    call = over_devices(
+        run, mesh, axes, params, state0, commands, policy, wind, how["policy_batched"]
+    )
+    return call(params, state0, commands, policy, dt, t0, wind)
+
+
+# An eager call over a mesh as one cached program (a `shard_map` called eagerly is traced and
+# compiled again at every call), the outermost jit, with XLA's options.
+outermost_over_devices = jax.jit(
+    _run_over_devices,
+    static_argnames=(*_STATIC, "mesh", "axes"),
+    compiler_options=dict(COMPILER_OPTIONS),
 )
 
 

@@ -71,12 +71,8 @@ def _traced_mesh(leaf: Any) -> tuple[Any, tuple[str, ...]] | None:
     return mesh, tuple(mesh.axis_names)
 
 
-def over_devices(run, mesh, axes, params, state0, commands, policy, wind=None, policy_batched=()):
-    """`run` under `jax.shard_map`: batched leaves split over `axes`, the rest replicated
-    (policy_batched: the policy's leaves that carry the vehicles)."""
-    from jax.sharding import PartitionSpec
-
-    split, whole = PartitionSpec(axes), PartitionSpec()
+def check_split(mesh: Any, axes: tuple[str, ...], state0: Any) -> None:
+    """Raise a one-line ValueError when the vehicles do not split evenly over `axes`."""
     count = int(np.prod([mesh.shape[a] for a in axes]))
     n = jax.tree.leaves(state0)[0].shape[0]
     if n % count:
@@ -84,6 +80,15 @@ def over_devices(run, mesh, axes, params, state0, commands, policy, wind=None, p
             f"batch_rollout: {n} vehicles do not split evenly over the {count} devices of the "
             "mesh (pad the batch to a multiple)"
         )
+
+
+def over_devices(run, mesh, axes, params, state0, commands, policy, wind=None, policy_batched=()):
+    """`run` under `jax.shard_map`: batched leaves split over `axes`, the rest replicated
+    (policy_batched: the policy's leaves that carry the vehicles)."""
+    from jax.sharding import PartitionSpec
+
+    check_split(mesh, axes, state0)
+    split, whole = PartitionSpec(axes), PartitionSpec()
     axes_of = params_axes(params)
     param_specs = Params(
         **{k: split if getattr(axes_of, k) == 0 else whole for k in leaf_ndims()},

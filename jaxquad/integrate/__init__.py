@@ -387,12 +387,7 @@ def batch_rollout(
     air = _air("batch_rollout", wind, dt, state0.pos.shape[0], state0.pos.dtype)
     policy_batched = _policy_batched(policy, policy_axes, state0)
     _xla_flags.warn_if_missing()
-    placed = _fast.batch_mesh(mesh, state0)
-    # Outside every trace the rollout is the program's outermost jit and compiles with
-    # `COMPILER_OPTIONS`; a mesh's shard_map traces it.
-    outermost = placed is None and _fast.outside_traces(params, state0, cmd, policy, dt, t0, air)
-    run = functools.partial(
-        _fast.outermost_run_batch if outermost else _fast.run_batch,
+    how = dict(
         method=method,
         save=save,
         steps=steps,
@@ -403,9 +398,18 @@ def batch_rollout(
         ),
         policy_batched=policy_batched,
     )
-    if placed is not None:
-        run = _fast.over_devices(run, *placed, params, state0, cmd, policy, air, policy_batched)
-    return run(params, state0, cmd, policy, dt, t0, air)
+    args = (params, state0, cmd, policy, dt, t0, air)
+    placed = _fast.batch_mesh(mesh, state0)
+    # Outside every trace the rollout is the program's outermost jit: it compiles with
+    # `COMPILER_OPTIONS`, and over a mesh as one cached program.
+    outermost = _fast.outside_traces(*args)
+    if placed is None:
+        return (_fast.outermost_run_batch if outermost else _fast.run_batch)(*args, **how)
+    _fast.check_split(*placed, state0)
+    if outermost:
+        return _fast.outermost_over_devices(*args, mesh=placed[0], axes=placed[1], **how)
+    run = functools.partial(_fast.run_batch, **how)
+    return _fast.over_devices(run, *placed, params, state0, cmd, policy, air, policy_batched)(*args)
 
 
 def _shares_memory(chunk: Any, policy: Policy | None, state0: Any, batched: Any) -> bool:
