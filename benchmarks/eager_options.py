@@ -11,13 +11,12 @@ rounds) and M vehicle-steps/s (median of every timed call, dispatch included).
 
 from __future__ import annotations
 
-import statistics
 import sys
 import time
 
 import jax
 import jax.numpy as jnp
-from measure import ab_parser, interleaved_times, write_json
+from measure import ab_parser, interleaved_times, print_ab_table, write_json
 
 import jaxquad as jq
 from jaxquad import fast
@@ -70,21 +69,14 @@ def main(argv: list[str] | None = None) -> int:
                 jax.block_until_ready(call())
 
             runs = [lambda v=v: timed(v) for v in variants]
+            for run in runs:  # `jax.clear_caches` above made the first variant's jit trace again
+                run()
             for variant, times in zip(variants, interleaved_times(runs, args.repeats), strict=True):
                 results[name][variant]["s"].extend(times)
             print(k, name, file=sys.stderr, flush=True)
     fast.outside_traces = outside
     out = {"machine": machine_info(), "n": args.n, "cases": results}
-    print("| case | without M/s (first call s) | with M/s (first call s) | speed | first call |")
-    print("|---|---:|---:|---:|---:|")
-    for name, by in results.items():
-        rate = {v: r["steps"] / statistics.median(r["s"]) / 1e6 for v, r in by.items()}
-        first = {v: statistics.median(r["first_call_s"]) for v, r in by.items()}
-        print(
-            f"| {name} | {rate['without']:.2f} ({first['without']:.2f}) | "
-            f"{rate['with']:.2f} ({first['with']:.2f}) | "
-            f"{rate['with'] / rate['without']:.2f}x | {first['with'] / first['without']:.2f}x |"
-        )
+    print_ab_table(results, "without", "with", "first_call_s", "first call")
     write_json(args.json, out)
     return 0
 

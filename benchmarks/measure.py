@@ -29,6 +29,7 @@ __all__ = [
     "BUDGET_S",
     "Compiled",
     "also",
+    "print_ab_table",
     "interleaved_times",
     "measure_jit",
     "median_time",
@@ -165,6 +166,21 @@ def also(row: dict, key: str, other: dict) -> None:
     """Record under row[key] the compile time and speed of `other`: the same program,
     compiled with other XLA options."""
     row[key] = {k: other[k] for k in ("compile_s", "vehicle_steps_per_s")}
+
+
+def print_ab_table(results: dict, a: str, b: str, seconds: str, what: str) -> None:
+    """The Markdown table of an A/B: per case (results[case][variant] with "steps", the
+    timed runs "s" and a list of seconds under `seconds`), each variant's M vehicle-steps/s
+    (median of its timed runs) and median `seconds`, then variant b's ratios to a."""
+    print(f"| case | {a} M/s ({what} s) | {b} M/s ({what} s) | speed | {what} |")
+    print("|---|---:|---:|---:|---:|")
+    for name, by in results.items():
+        rate = {v: r["steps"] / statistics.median(r["s"]) / 1e6 for v, r in by.items()}
+        secs = {v: statistics.median(r[seconds]) for v, r in by.items()}
+        print(
+            f"| {name} | {rate[a]:.2f} ({secs[a]:.2f}) | {rate[b]:.2f} ({secs[b]:.2f}) | "
+            f"{rate[b] / rate[a]:.2f}x | {secs[b] / secs[a]:.2f}x |"
+        )
 
 
 def ab_parser(doc: str, rounds: int, repeats: int) -> argparse.ArgumentParser:

@@ -4,7 +4,7 @@ True) in one process, JAX's caches cleared before each compile, the two compiled
 timed runs interleaved. The held SE(3) controller computes one command per step, the others
 one at every stage. Crazyflie preset, RK4, float32, dt 2 ms, N = 1000, 1000 steps, and the
 README Quickstart's sweep program (one device's block of 1024 vehicles, SE(3) at 1 kHz,
-5 s); compile s (the first call, tracing included, median over the rounds) and M
+5 s); compile s (tracing, lowering and XLA's compile, median over the rounds) and M
 vehicle-steps/s (median of every timed run).
 
     python benchmarks/rolled_stages.py [--rounds 3] [--repeats 15] [--only NAME] [--json FILE.json]
@@ -12,13 +12,12 @@ vehicle-steps/s (median of every timed run).
 
 from __future__ import annotations
 
-import statistics
 import sys
 import time
 
 import jax
 import jax.numpy as jnp
-from measure import ab_parser, interleaved_times, write_json
+from measure import ab_parser, interleaved_times, print_ab_table, write_json
 
 import jaxquad as jq
 from jaxquad.bench import machine_info
@@ -70,8 +69,11 @@ def main(argv: list[str] | None = None) -> int:
                 jax.clear_caches()
                 f, inputs, steps = fn()
                 t = time.perf_counter()
-                jax.block_until_ready(f(*inputs))
+                # A compiled object: `jax.clear_caches` before the other variant would make
+                # a jitted function trace again, with the other variant's setting.
+                f = f.lower(*inputs).compile()
                 compile_s = time.perf_counter() - t
+                jax.block_until_ready(f(*inputs))
                 compiled[variant] = f, inputs
                 results.setdefault(name, {}).setdefault(
                     variant, {"compile_s": [], "s": [], "steps": steps}
@@ -92,18 +94,8 @@ def main(argv: list[str] | None = None) -> int:
             )
     scan.ROLLED_CLOSED_LOOPS = True
     out = {"machine": machine_info(), "n": args.n, "cases": {}}
-    print("| case | unrolled M/s (compile s) | rolled M/s (compile s) | speed | compile |")
-    print("|---|---:|---:|---:|---:|")
-    for name, by in results.items():
-        rate = {v: r["steps"] / statistics.median(r["s"]) / 1e6 for v, r in by.items()}
-        comp = {v: statistics.median(r["compile_s"]) for v, r in by.items()}
-        out["cases"][name] = by
-        print(
-            f"| {name} | {rate['unrolled']:.2f} ({comp['unrolled']:.2f}) | "
-            f"{rate['rolled']:.2f} ({comp['rolled']:.2f}) | "
-            f"{rate['rolled'] / rate['unrolled']:.2f}x | "
-            f"{comp['rolled'] / comp['unrolled']:.2f}x |"
-        )
+    out["cases"] = results
+    print_ab_table(results, "unrolled", "rolled", "compile_s", "compile")
     write_json(args.json, out)
     return 0
 
