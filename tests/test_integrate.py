@@ -554,6 +554,29 @@ def test_an_eager_call_does_not_trace_its_policy_again():
     assert derivative_rule("auto", jq.as_policy(fn), s0, 0.0, 1e-3, batched=False) == "recompute"
 
 
+def test_step_is_one_compiled_program_for_new_values():
+    """`step` runs as one jitted program (called in a Python loop, op-by-op dispatch cost
+    milliseconds a step): new commands, times, steps and gains reuse it, and it equals the
+    first step of `rollout`."""
+    p = jq.preset("crazyflie")
+    s = jq.hover_state(p).replace(omega=jnp.asarray([0.3, -0.2, 0.1]))
+    w = jq.hover_speed(p) * jnp.asarray([1.01, 0.99, 1.02, 0.98])
+    pd = jq.make_pd_hover(p)
+    size = jq.integrate._step_jit._cache_size
+    for command in (w, pd):
+        jq.step(p, s, command, 2e-3, t=0.1)
+        compiled = size()
+        again = jq.step(p, s, command if command is pd else 1.01 * w, 1e-3, t=0.3)
+        assert size() == compiled
+        first = jq.rollout(
+            p, s, command if command is pd else 1.01 * w[None], 1e-3, steps=1, t0=0.3, save="final"
+        )
+        for a, b in zip(jax.tree.leaves(again), jax.tree.leaves(first), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15)
+    jq.step(p, s, pd.replace(kp_z=2.0 * pd.kp_z), 2e-3)
+    assert size() == compiled  # a new gain is a new value
+
+
 def test_an_eager_batch_rollout_compiles_with_the_compiler_options_and_a_traced_one_without():
     """XLA takes compiler options on the outermost jit only (on a nested one they are an
     error): an eager call compiles with `COMPILER_OPTIONS`, a call under any trace (jit,
@@ -1019,6 +1042,7 @@ def test_bad_inputs_get_a_one_line_error_before_tracing(case, monkeypatch):
     traced = []
     monkeypatch.setattr(jq.fast, "run_batch", lambda *a, **k: traced.append(1))
     monkeypatch.setattr(jq.fast, "outermost_run_batch", lambda *a, **k: traced.append(1))
+    monkeypatch.setattr(jq.integrate, "_step_jit", lambda *a, **k: traced.append(1))
     monkeypatch.setattr(jq.fast, "scan_rollout_jit", lambda *a, **k: traced.append(1))
     error = TypeError if case == "not a state" else ValueError
     with pytest.raises(error, match=message) as info:

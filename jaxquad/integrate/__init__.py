@@ -86,6 +86,18 @@ def step(
     """
     _check_inputs("step", params, state, command, dt, t, batched=False, steps=False)
     _check_method("step", method)
+    dtype = state.pos.dtype
+    if isinstance(command, Policy) or callable(command):
+        command = as_policy(command)
+    else:
+        command = jnp.asarray(command, dtype)
+    air = _air("step", wind, dt, None, dtype)
+    return _step_jit(params, state, command, dt, t, air, method=method)
+
+
+@functools.partial(jax.jit, static_argnames=("method",))
+def _step_jit(params, state, command, dt, t, air, *, method):
+    # One jitted step: called in a Python loop, op-by-op dispatch cost milliseconds a step.
     method_ = tableau(method)
     dtype = state.pos.dtype
     dt = jnp.asarray(dt, dtype)
@@ -95,15 +107,11 @@ def step(
 
         def fn(tt, s):
             return command(memory, tt, s)
-    elif callable(command):
-        fn = command
     else:
-        held = jnp.asarray(command, dtype)
 
         def fn(tt, s):
-            return held
+            return command
 
-    air = _air("step", wind, dt, None, dtype)
     if air is None:
         return _fast.plain_step(params, inverse_inertia(params), state, fn, t, dt, method_)
     air = air.prepare(t, dt, 1)
