@@ -247,3 +247,22 @@ def test_rotor_drag_opposes_air_velocity_at_each_rotor():
     np.testing.assert_allclose(
         force, np.array([0, 0, thrust]) - 4 * 2000.0 * kd * np.asarray(v), rtol=1e-12
     )
+
+
+def test_dynamics_from_eager_code_is_one_compiled_program():
+    """Called from eager code (a solver's right-hand side), `dynamics` runs one compiled
+    program that new states and commands reuse, with the values of the plain stages."""
+    from jaxquad.multirotor.dynamics import _dynamics, dynamics_with
+
+    p = jq.preset("crazyflie")
+    s = jq.hover_state(p).replace(omega=jnp.asarray([0.2, -0.1, 0.3]))
+    w = jq.hover_speed(p) * jnp.asarray([1.01, 0.99, 1.02, 0.98])
+    jq.dynamics(p, s.replace(vel=jnp.asarray([1.0, 0.0, -0.5])), 1.02 * w, jnp.ones(3))
+    compiled = _dynamics._cache_size()
+    out = jq.dynamics(p, s.replace(vel=jnp.asarray([0.5, 0.1, 0.0])), 0.99 * w, jnp.ones(3))
+    assert _dynamics._cache_size() == compiled
+    plain = dynamics_with(
+        p, jq.inverse_inertia(p), s.replace(vel=jnp.asarray([0.5, 0.1, 0.0])), 0.99 * w, jnp.ones(3)
+    )
+    for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(plain), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15)

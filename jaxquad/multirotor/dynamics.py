@@ -186,6 +186,13 @@ def dynamics(
             f"dynamics: command has shape {jnp.shape(command)}, expected ({rotors},) "
             "(jax.vmap for a batch)"
         )
+    return _dynamics(params, state, command, air)
+
+
+# One compile for calls from eager code (a solver's right-hand side), not one per operation
+# (benchmarks/RESULTS.md).
+@jax.jit
+def _dynamics(params, state, command, air):
     return dynamics_with(params, inverse_inertia(params), state, command, air)
 
 
