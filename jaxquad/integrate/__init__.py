@@ -387,6 +387,10 @@ def batch_rollout(
     `jax.jit` (a traced input on a mesh of `Auto` axes splits the vehicles over all of them
     when N divides evenly). Results equal one device's to rounding (each device's blocks hold
     fewer vehicles).
+
+    Called outside any trace (no `jax.jit`, `jax.grad` or `jax.vmap` around it), the
+    rollout is the program's outermost jit and compiles with `COMPILER_OPTIONS`, over a mesh
+    as one cached program; inside your own jit it compiles with that jit's options.
     """
     _check_inputs("batch_rollout", params, state0, commands, dt, t0, batched=True)
     _check_method("batch_rollout", method)
