@@ -27,6 +27,7 @@ from jaxquad.fast.batch import (
     outermost_run_batch,
     outside_traces,
     run_batch,
+    run_over_devices,
     to_batch_last,
 )
 from jaxquad.fast.derivative import DERIVATIVES, ROTOR_SCALARS, derivative_rule
@@ -64,6 +65,7 @@ __all__ = [
     "params_axes",
     "plain_step",
     "run_batch",
+    "run_over_devices",
     "save_every",
     "scan_rollout_jit",
     "stage_derivative",

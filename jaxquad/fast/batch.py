@@ -164,7 +164,8 @@ outermost_run_batch = jax.jit(
 )
 
 
-def _run_over_devices(params, state0, commands, policy, dt, t0, wind=None, *, mesh, axes, **how):
+def run_over_devices(params, state0, commands, policy, dt, t0, wind=None, *, mesh, axes, **how):
+    """`run_batch` with its vehicles split over the `axes` of `mesh` (`over_devices`)."""
     run = functools.partial(run_batch, **how)
     call = over_devices(
         run, mesh, axes, params, state0, commands, policy, wind, how["policy_batched"]
@@ -175,7 +176,7 @@ def _run_over_devices(params, state0, commands, policy, dt, t0, wind=None, *, me
 # An eager call over a mesh as one cached program (a `shard_map` called eagerly is traced and
 # compiled again at every call), the outermost jit, with XLA's options.
 outermost_over_devices = jax.jit(
-    _run_over_devices,
+    run_over_devices,
     static_argnames=(*_STATIC, "mesh", "axes"),
     compiler_options=dict(COMPILER_OPTIONS),
 )

@@ -84,10 +84,10 @@ def check_split(mesh: Any, axes: tuple[str, ...], state0: Any) -> None:
 
 def over_devices(run, mesh, axes, params, state0, commands, policy, wind=None, policy_batched=()):
     """`run` under `jax.shard_map`: batched leaves split over `axes`, the rest replicated
-    (policy_batched: the policy's leaves that carry the vehicles)."""
+    (policy_batched: the policy's leaves that carry the vehicles; the split is checked
+    before, `check_split`)."""
     from jax.sharding import PartitionSpec
 
-    check_split(mesh, axes, state0)
     split, whole = PartitionSpec(axes), PartitionSpec()
     axes_of = params_axes(params)
     param_specs = Params(

@@ -418,10 +418,8 @@ def batch_rollout(
     if placed is None:
         return (_fast.outermost_run_batch if outermost else _fast.run_batch)(*args, **how)
     _fast.check_split(*placed, state0)
-    if outermost:
-        return _fast.outermost_over_devices(*args, mesh=placed[0], axes=placed[1], **how)
-    run = functools.partial(_fast.run_batch, **how)
-    return _fast.over_devices(run, *placed, params, state0, cmd, policy, air, policy_batched)(*args)
+    run = _fast.outermost_over_devices if outermost else _fast.run_over_devices
+    return run(*args, mesh=placed[0], axes=placed[1], **how)
 
 
 def _shares_memory(chunk: Any, policy: Policy | None, state0: Any, batched: Any) -> bool:
