@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad._eager import one_program
 from jaxquad._pytree import pytree_dataclass, static_field
 from jaxquad.control.common import _astype, _dot3, _matvec, _Replace
 from jaxquad.control.mixer import make_mixer
@@ -89,7 +90,7 @@ def linearize(params: Params, state: State, command: Array) -> tuple[Array, Arra
     return _linearize(params, state, jnp.asarray(command, state.pos.dtype))
 
 
-@jax.jit
+@one_program
 def _linearize(params: Params, state: State, command: Array) -> tuple[Array, Array]:
     rotors = params.terms.motor_lag
 

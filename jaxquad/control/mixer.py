@@ -3,11 +3,10 @@ then roll and pitch, thrust last when the rotors saturate."""
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 
+from jaxquad._eager import one_program
 from jaxquad._pytree import pytree_dataclass
 from jaxquad.control.common import _matvec, _Replace
 from jaxquad.multirotor.params import Params
@@ -96,7 +95,7 @@ def _fit(base: Array, delta: Array, lo: Array, hi: Array) -> Array:
     return s * delta
 
 
-@functools.partial(jax.jit, static_argnames="lag_speedup")  # one compile, not one per op
+@one_program(static_argnames=("lag_speedup",))  # one compile, not one per op
 def make_mixer(params: Params, *, lag_speedup: float = 4.0) -> Mixer:
     """The `Mixer` of a vehicle (unbatched `params`); computes the pseudo-inverse once.
 

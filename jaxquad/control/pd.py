@@ -7,6 +7,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from jaxquad._eager import one_program
 from jaxquad._pytree import pytree_dataclass
 from jaxquad.control.common import _astype, _flat, _Replace
 from jaxquad.control.gains import _LAG_SPEEDUP, _attitude_design, _position_design, _reference
@@ -82,6 +83,7 @@ class PDHover(Policy, _Replace):
         return c.mixer(thrust, torque, state.rotor_speed)
 
 
+@one_program  # from eager code one compile, not one per operation
 def make_pd_hover(params: Params, reference: Any = None) -> PDHover:
     """`PDHover` with default gains for the vehicle; default reference: rest at the origin.
 

@@ -8,6 +8,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from jaxquad._eager import one_program
 from jaxquad._pytree import pytree_dataclass
 from jaxquad.control.common import (
     _astype,
@@ -210,6 +211,7 @@ class SE3(_Tracking):
         return c.mixer(thrust, torque, state.rotor_speed)
 
 
+@one_program(static_argnames=("integral", "rate"))  # one compile from eager code
 def make_cascaded(
     params: Params, reference: Any = None, *, integral: bool = True, rate: float | None = None
 ) -> Cascaded | SampleAndHold:
@@ -241,6 +243,7 @@ def make_cascaded(
     return policy if rate is None else sample_and_hold(policy, rate, params.mass.dtype)
 
 
+@one_program(static_argnames=("integral", "rate"))  # one compile from eager code
 def make_se3(
     params: Params, reference: Any = None, *, integral: bool = True, rate: float | None = None
 ) -> SE3 | SampleAndHold:

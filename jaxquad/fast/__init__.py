@@ -21,11 +21,11 @@ Every path gives the values of ``jax.vmap`` of the plain code to rounding (tests
 the measurements behind each choice are in benchmarks/RESULTS.md.
 """
 
+from jaxquad._eager import outside_traces
 from jaxquad.fast.batch import (
     DERIVATIVE_CHUNK,
     outermost_over_devices,
     outermost_run_batch,
-    outside_traces,
     run_batch,
     run_over_devices,
     to_batch_last,

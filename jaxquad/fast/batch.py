@@ -4,7 +4,6 @@ run block after block and over devices."""
 from __future__ import annotations
 
 import functools
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -180,17 +179,6 @@ outermost_over_devices = jax.jit(
     static_argnames=(*_STATIC, "mesh", "axes"),
     compiler_options=dict(COMPILER_OPTIONS),
 )
-
-
-def outside_traces(*args: Any) -> bool:
-    """Whether a call runs outside every JAX trace (no jit, grad or vmap around it, no tracer
-    among `args`): its jit is then the program's outermost."""
-    from jax._src import core
-
-    clean = getattr(core, "trace_state_clean", None)
-    if clean is None or not clean():
-        return False
-    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(args))
 
 
 def blocked_rollout(

@@ -40,6 +40,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from jaxquad._eager import one_program
 from jaxquad._pytree import pytree_dataclass, static_field
 from jaxquad.integrate import TABLEAUS
 from jaxquad.multirotor.params import Params, Terms
@@ -173,6 +174,7 @@ def _rotor_squares(params: Params, wrench: Array, v_body: Array, omega: Array) -
     return w2
 
 
+@one_program  # from eager code one compile, not one per operation
 def inverse_dynamics(params: Params, flat: FlatOutput) -> InverseDynamics:
     """Attitude, body rates, torques and rotor speeds that fly `flat` (one instant).
 
@@ -183,7 +185,7 @@ def inverse_dynamics(params: Params, flat: FlatOutput) -> InverseDynamics:
     Returns:
       An `InverseDynamics`. Exact for the force model without rotor drag (rotor drag is not
       compensated); `rotor_speed` is the speed the rotors must have, not the command of a
-      lagged motor (see `rotor_command`).
+      lagged motor (see `rotor_command`). Called from eager code, one compiled program.
     """
     dtype = flat.pos.dtype
 
