@@ -391,7 +391,8 @@ def test_gradients_through_a_full_model_match_finite_differences():
 def test_batch_gradients_in_blocks_equal_those_of_single_rollouts():
     """Reverse and forward mode through batch_rollout (whose derivatives run their own blocks
     and split components) against vmap of rollout, per vehicle, for a policy and commands.
-    (Euler steps: the same code paths as RK4, compiled in a fraction of the time.)"""
+    (Euler steps: the same code paths as RK4, compiled in a fraction of the time; each
+    derivative jitted: one program, where eager autodiff compiles the passes apart.)"""
     p = jq.preset("crazyflie").replace(drag=jnp.array([0.01, 0.01, 0.02]))
     n, steps = 5, 60
     rng = np.random.default_rng(4)
@@ -409,14 +410,14 @@ def test_batch_gradients_in_blocks_equal_those_of_single_rollouts():
     def reference(params, state0, cmd):
         one = jax.vmap(
             lambda s, c: jq.rollout(params, s, c, 1e-3, method="euler", steps=steps, save="final"),
-            in_axes=(0, None if cmd is policy else 0),
+            in_axes=(0, None if isinstance(cmd, SampleAndHold) else 0),
         )(state0, cmd)
         return jnp.sum(one.pos**2) + jnp.sum(one.omega**2)
 
     for cmd in (commands, policy):
-        want = jax.grad(reference, argnums=(0, 1))(p, s0, cmd)
+        want = jax.jit(jax.grad(reference, argnums=(0, 1)))(p, s0, cmd)
         for chunk in (2,):
-            got = jax.grad(loss, argnums=(0, 1))(p, s0, cmd, chunk)
+            got = jax.jit(jax.grad(loss, argnums=(0, 1)), static_argnums=3)(p, s0, cmd, chunk)
             jax.tree.map(
                 lambda a, b: np.testing.assert_allclose(
                     a, b, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(b)))
@@ -426,8 +427,12 @@ def test_batch_gradients_in_blocks_equal_those_of_single_rollouts():
             )
         # Forward mode: the derivative along k_thrust.
         tangent = jax.tree.map(jnp.zeros_like, p).replace(k_thrust=jnp.asarray(1e-10))
-        _, got = jax.jvp(lambda q, cmd=cmd: loss(q, s0, cmd, 2), (p,), (tangent,))
-        _, want = jax.jvp(lambda q, cmd=cmd: reference(q, s0, cmd), (p,), (tangent,))
+        _, got = jax.jit(jax.jvp, static_argnums=0)(
+            lambda q, cmd=cmd: loss(q, s0, cmd, 2), (p,), (tangent,)
+        )
+        _, want = jax.jit(jax.jvp, static_argnums=0)(
+            lambda q, cmd=cmd: reference(q, s0, cmd), (p,), (tangent,)
+        )
         np.testing.assert_allclose(got, want, rtol=1e-9)
 
     # One mass, inertia, thrust coefficient and motor time constant per vehicle, the other
@@ -449,9 +454,9 @@ def test_batch_gradients_in_blocks_equal_those_of_single_rollouts():
         )(params, state0, cmd)
         return jnp.sum(one.pos**2) + jnp.sum(one.omega**2)
 
-    want = jax.grad(reference_batch)(batch, s0, commands)
+    want = jax.jit(jax.grad(reference_batch))(batch, s0, commands)
     for chunk in (2, None):
-        got = jax.grad(loss)(batch, s0, commands, chunk)
+        got = jax.jit(jax.grad(loss), static_argnums=3)(batch, s0, commands, chunk)
         jax.tree.map(
             lambda a, b: np.testing.assert_allclose(
                 a, b, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(b)))
