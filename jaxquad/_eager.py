@@ -40,7 +40,8 @@ def outside_traces(*args: Any) -> bool:
 def one_program(fn: F | None = None, *, static_argnames: Sequence[str] = ()) -> Any:
     """`fn`, compiled as one program when called from eager code with array-like arguments;
     under a trace, or with an argument jit cannot take (a plain Python callable, a string
-    outside `static_argnames`), `fn` as written. The jitted function is ``.program``."""
+    outside `static_argnames`, an unhashable static value), `fn` as written. The jitted
+    function is ``.program``."""
     if fn is None:
         return functools.partial(one_program, static_argnames=static_argnames)
     static = tuple(static_argnames)
@@ -59,9 +60,25 @@ def one_program(fn: F | None = None, *, static_argnames: Sequence[str] = ()) -> 
             {k: v for k, v in kwargs.items() if k not in static},
         )
         leaves = jax.tree.leaves(traced)
-        if all(isinstance(x, _ARRAY_LIKE) for x in leaves) and outside_traces(leaves):
+        if (
+            all(isinstance(x, _ARRAY_LIKE) for x in leaves)
+            and _hashable(args, kwargs, static_at, static)
+            and outside_traces(leaves)
+        ):
             return program(*args, **kwargs)
         return fn(*args, **kwargs)
 
     call.program = program  # type: ignore[attr-defined]
     return call
+
+
+def _hashable(args: Any, kwargs: Any, static_at: set[int], static: tuple[str, ...]) -> bool:
+    # an unhashable static value (an array given as `rate`) gets fn's own error, not jit's
+    values = [a for i, a in enumerate(args) if i in static_at]
+    values += [v for k, v in kwargs.items() if k in static]
+    try:
+        for value in values:
+            hash(value)
+    except TypeError:
+        return False
+    return True

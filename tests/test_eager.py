@@ -6,6 +6,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import jaxquad as jq
 from jaxquad._eager import one_program
@@ -52,6 +53,8 @@ def test_a_controller_built_from_eager_code_is_one_program_with_static_options()
     assert type(held).__name__ == "SampleAndHold" and float(held.period) == 1 / 250.0
     _close(again, make_se3.__wrapped__(p.replace(mass=p.mass * 0.9), rate=250.0))
     np.testing.assert_allclose(again.policy.params.mass, 0.9 * p.mass, rtol=1e-12)
+    with pytest.raises(ValueError, match="rate must be a positive number"):  # its own message
+        make_se3(p, rate=np.array(250.0))
 
 
 def test_one_program_falls_back_to_the_plain_function_for_arguments_jit_cannot_take():
@@ -72,3 +75,5 @@ def test_one_program_falls_back_to_the_plain_function_for_arguments_jit_cannot_t
     assert float(static(3.0, "double")) == 6.0 and calls[-1] is True
     assert float(static(4.0, how="double")) == 8.0
     assert static.program._cache_size() == 2  # positional and keyword calls key differently
+    assert float(static(3.0, [1.0], factor=1.0)) == 3.0  # an unhashable static value
+    assert calls[-1] is False and static.program._cache_size() == 2
