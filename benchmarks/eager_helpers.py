@@ -18,6 +18,8 @@ import subprocess
 import sys
 import time
 
+from measure import write_json
+
 _CHILD = r"""
 import json, sys, time
 import jax, jax.numpy as jnp
@@ -124,9 +126,7 @@ def main() -> None:
                 flush=True,
             )
     print(f"cpu: {info['cpu']}, {info['cores']} cores")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(results, f, indent=1)
+    write_json(args.json, results)
 
 
 if __name__ == "__main__":
