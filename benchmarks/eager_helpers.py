@@ -27,8 +27,8 @@ import jaxquad as jq
 
 which, variant = sys.argv[1], sys.argv[2]
 if variant == "op by op":
-    # the helpers as they were: plain functions (make_mixer and linearize's program: a jit
-    # without compiler options)
+    # the helpers as they were: plain functions (make_mixer, linearize's and
+    # feedforward_table's programs: a jit without compiler options)
     import importlib
     import pkgutil
     # (by module path: jaxquad.control.lqr is also the name of a function)
@@ -44,6 +44,9 @@ if variant == "op by op":
         tracking.make_cascaded: tracking.make_cascaded.__wrapped__,
         mixer.make_mixer: jax.jit(mixer.make_mixer.__wrapped__, static_argnames="lag_speedup"),
         lqr._linearize: jax.jit(lqr._linearize.__wrapped__),
+        flatness._feedforward_table: jax.jit(
+            flatness._feedforward_table.__wrapped__, static_argnames=("rows", "rule")
+        ),
     }
     names = ["jaxquad"] + [m.name for m in pkgutil.walk_packages(jq.__path__, "jaxquad.")]
     names = [n for n in names if not n.endswith("__main__")]  # (that one runs the CLI)
@@ -69,6 +72,7 @@ cases = {
     "make_pd_hover": lambda: jq.make_pd_hover(p),
     "make_lqr_hover": lambda: jq.make_lqr_hover(p),
     "make_mixer": lambda: jq.make_mixer(p),
+    "feedforward_table": lambda: jq.feedforward_table(p, lap, 2e-3, 3001),
 }
 jax.block_until_ready(jax.jit(lambda x: x + 1.0)(jnp.zeros(3)))  # JAX started
 call = cases[which]
@@ -90,6 +94,7 @@ CASES = (
     "make_pd_hover",
     "make_lqr_hover",
     "make_mixer",
+    "feedforward_table",
 )
 VARIANTS = ("op by op", "one program")
 

@@ -302,7 +302,7 @@ def inverse_dynamics_at(
     return _inverse_dynamics_at(params, trajectory, trajectory._time(jnp.asarray(t)))
 
 
-@jax.jit
+@one_program  # from eager code one program, with jaxquad's compiler options
 def _inverse_dynamics_at(
     params: Params, trajectory: Trajectory, t: Array
 ) -> tuple[FlatOutput, InverseDynamics]:
@@ -414,7 +414,7 @@ def feedforward_commands(
     return feedforward_table(params, trajectory, dt, rows, t0=t0, rule=rule).commands
 
 
-@functools.partial(jax.jit, static_argnames=("rows", "rule"))
+@one_program(static_argnames=("rows", "rule"))  # (as _inverse_dynamics_at)
 def _feedforward_table(
     params: Params, trajectory: Trajectory, dt: Array, t0: Array, *, rows: int, rule: str
 ) -> FeedforwardTable:
