@@ -42,6 +42,24 @@ def test_inverse_dynamics_from_eager_code_is_one_program_and_the_plain_code_unde
     assert inverse_dynamics.program._cache_size() == compiled
 
 
+def test_a_feedforward_table_from_eager_code_is_one_program_for_new_values():
+    """feedforward_table (rows and rule static) reuses its program for a new vehicle and
+    trajectory of the same shapes, and under the caller's jit gives the same table."""
+    from jaxquad.trajectory.flatness import _feedforward_table
+
+    p = jq.preset("seed004")
+    table = jq.feedforward_table(p, jq.circle(2.0, 1.0, 6.0), 2e-3, 11)
+    compiled = _feedforward_table.program._cache_size()
+    assert compiled >= 1
+    heavy, wide = p.replace(mass=p.mass * 1.2), jq.circle(3.0, 1.0, 6.0)
+    again = jq.feedforward_table(heavy, wide, 2e-3, 11)
+    assert _feedforward_table.program._cache_size() == compiled
+    assert not np.allclose(np.asarray(again.commands), np.asarray(table.commands))
+    traced = jax.jit(lambda q, tr: jq.feedforward_table(q, tr, 2e-3, 11))(heavy, wide)
+    _close(again, traced)
+    assert _feedforward_table.program._cache_size() == compiled
+
+
 def test_a_controller_built_from_eager_code_is_one_program_with_static_options():
     """make_se3 with rate= (static: it picks SampleAndHold) compiles once for new params."""
     p = jq.preset("crazyflie")
