@@ -55,14 +55,15 @@ def one_program(fn: F | None = None, *, static_argnames: Sequence[str] = ()) -> 
 
     @functools.wraps(fn)
     def call(*args: Any, **kwargs: Any) -> Any:
-        traced = (
-            [a for i, a in enumerate(args) if i not in static_at],
-            {k: v for k, v in kwargs.items() if k not in static},
-        )
+        traced, fixed = [], []  # the arguments jit traces, and its static ones
+        for i, a in enumerate(args):
+            (fixed if i in static_at else traced).append(a)
+        for k, v in kwargs.items():
+            (fixed if k in static else traced).append(v)
         leaves = jax.tree.leaves(traced)
         if (
             all(isinstance(x, _ARRAY_LIKE) for x in leaves)
-            and _hashable(args, kwargs, static_at, static)
+            and _hashable(fixed)
             and outside_traces(leaves)
         ):
             return program(*args, **kwargs)
@@ -72,10 +73,8 @@ def one_program(fn: F | None = None, *, static_argnames: Sequence[str] = ()) -> 
     return call
 
 
-def _hashable(args: Any, kwargs: Any, static_at: set[int], static: tuple[str, ...]) -> bool:
+def _hashable(values: list[Any]) -> bool:
     # an unhashable static value (an array given as `rate`) gets fn's own error, not jit's
-    values = [a for i, a in enumerate(args) if i in static_at]
-    values += [v for k, v in kwargs.items() if k in static]
     try:
         for value in values:
             hash(value)
