@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 
 import jaxquad
 from jaxquad.errors import UserError
@@ -373,8 +373,21 @@ def vehicles(draw: Any) -> dict[str, Any]:
     return values
 
 
+_SUBNORMAL = 1.1125369292536e-309  # its last bit is lost when halved
+
+
 @FUZZ
 @given(values=vehicles())
+@example(
+    values={
+        "mass": 1.0,
+        "inertia": [[1.25, _SUBNORMAL, 0.0], [_SUBNORMAL, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        "rotor_positions": [[0.0, 0.0, 0.0]],
+        "rotor_directions": [1],
+        "k_thrust": 1.0,
+        "k_torque": 0.0,
+    }
+)
 def test_round_trip_toml_and_json(tmp_path, values):
     p = params_from_dict(values, dtype=jnp.float64)
     toml_path = tmp_path / "rt.toml"

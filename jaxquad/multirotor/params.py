@@ -299,7 +299,8 @@ def validate_dict(values: Mapping[str, Any], source: str | None = None) -> dict[
         raise UserError(f"{_where(source, 'inertia')}: matrix is not symmetric")
     if np.linalg.eigvalsh(inertia).min() <= 0:
         raise UserError(f"{_where(source, 'inertia')}: matrix is not positive definite")
-    out["inertia"] = 0.5 * inertia + 0.5 * inertia.T
+    # Halve only the pairs that differ: halving a symmetric pair rounds a subnormal entry.
+    out["inertia"] = np.where(inertia == inertia.T, inertia, 0.5 * inertia + 0.5 * inertia.T)
 
     pos = out["rotor_positions"]
     if pos.ndim != 2 or pos.shape[1] != 3 or pos.shape[0] < 1:
